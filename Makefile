@@ -1,0 +1,61 @@
+# bopbench — two commands do the whole set-up on a fresh machine:
+#   make setup   (creates .venv, installs system libs where root, the project and its test extras)
+#   make test    (runs the whole test suite; runs `make setup` first if needed)
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+PIP := $(PY) -m pip
+export PYOPENGL_PLATFORM ?= egl
+export EGL_PLATFORM ?= surfaceless
+export MPLBACKEND ?= Agg
+
+DATASET ?= synth
+BOP_ROOT ?= ./data/bop
+SEGMENTATION ?=
+OUT ?= out
+EXPERIMENT ?= bopbench
+SYNTH_ROOT ?= ./data/synth-default
+
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+
+.PHONY: setup test perf bench report ui clean sysdeps
+
+setup: $(STAMP)
+
+sysdeps:
+	@bash .ci/sysdeps.sh
+
+$(STAMP): pyproject.toml
+	@bash .ci/sysdeps.sh
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PIP) install -q --upgrade pip setuptools wheel
+	@# CPU torch first (a wheel on this machine's disk or the CPU index), so no CUDA build is pulled.
+	$(PIP) install -q "torch==2.13.0" || $(PIP) install -q torch --index-url https://download.pytorch.org/whl/cpu
+	@# pyrender first, then PyOpenGL upgraded in a second step (see pyproject.toml).
+	$(PIP) install -q "pyrender==0.1.45"
+	$(PIP) install -q -e ".[test]"
+	$(PIP) install -q --upgrade "PyOpenGL>=3.1.7"
+	@rm -f $(VENV)/.installed-*
+	@touch $@
+	@echo "bopbench installed in $(VENV)"
+
+test: setup
+	$(PY) -m pytest -q $(PYTEST_ARGS)
+
+perf: setup
+	$(PY) -m bopbench.pipelines.perf $(PERF_ARGS)
+
+bench: setup
+	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
+		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),)
+
+report: setup
+	$(VENV)/bin/bopbench report --experiment $(EXPERIMENT) --tracking-uri sqlite:///$(OUT)/mlflow.db --out $(OUT)/report
+
+ui: setup
+	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(VENV)/bin/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
+		--backend-store-uri sqlite:///$(OUT)/mlflow.db
+
+clean:
+	rm -rf .bopbench-cache $(OUT) build *.egg-info

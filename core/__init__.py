@@ -1,0 +1,1 @@
+"""bopbench.core."""

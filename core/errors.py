@@ -1,0 +1,32 @@
+"""Typed errors raised at the boundaries of bopbench.
+
+Every message names the file (or config key), the field and what was expected, so a user
+can fix the input without reading a traceback.
+"""
+from __future__ import annotations
+
+
+class BopbenchError(Exception):
+    """Base class of every error bopbench raises on purpose."""
+
+
+class DataError(BopbenchError):
+    """A dataset, detection or results file is missing, malformed or inconsistent."""
+
+
+class ConfigError(BopbenchError):
+    """A run configuration is invalid (unknown key, wrong type, out-of-range value)."""
+
+
+class BackendError(BopbenchError):
+    """A feature backend is unknown or cannot be built (e.g. missing model weights)."""
+
+
+def where(path: object, field: str | None = None, line: int | None = None) -> str:
+    """Format a location prefix such as ``'scene_gt.json' [key '3/0'] line 12: ``."""
+    s = f"{path}"
+    if line is not None:
+        s += f" line {line}"
+    if field is not None:
+        s += f" [{field}]"
+    return s + ": "

@@ -1,0 +1,1 @@
+"""bopbench.stages.backends."""

@@ -1,0 +1,111 @@
+"""Frozen, typed hyper-parameters of the FreeZeV2 stages.
+
+Defaults are the paper's ("Experimental setup"), with the offline default backends
+(XFeat for vision, FPFH for geometry). Each stage reads only its own section; the pipeline
+hashes exactly that section (plus the backend names it uses) into the stage's cache key.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass(frozen=True)
+class IngestionConfig:
+    """Segmentation ingestion: which candidate masks each segmenter contributes."""
+
+    # localization: M = N + extra_masks ("n_plus"), or M = masks_factor * N ("times").
+    m_rule: str = "n_plus"  # "n_plus" | "times"
+    extra_masks: int = 1  # M = N + 1 (paper)
+    masks_factor: int = 2  # used when m_rule == "times" (M = 2N)
+    detection_max_masks: int = 100  # M in 6D detection
+    tau_mask: float = 0.4  # detection: drop masks scored below this
+
+
+@dataclass(frozen=True)
+class QueryConfig:
+    """Query caching (offline, once per object)."""
+
+    n_points_raw: int = 8000  # Poisson-disk samples before the visibility filter
+    n_points: int = 5000  # target size of P_Q after filtering (subsampled if above)
+    icosphere_subdivisions: int = 2  # 162 viewpoints
+    image_size: int = 480
+    object_fill: float = 0.5  # object spans ~50 % of the image
+    min_views: int = 18  # V
+    visibility_tol_rel: float = 0.01  # |z_point - z_rendered| < tol * diameter => visible
+    view_weight: str = "cosine"  # "cosine" (|n . view dir|) or "uniform"
+    geo_scales: tuple = (0.3, 0.4)  # neighbourhood radii, fraction of the diameter
+    geo_dim: int = 32  # per scale; fused dim = 2 * len(geo_scales) * geo_dim
+    n_views_batch: int = 18  # views per backbone forward pass
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """Target features (online, per candidate mask)."""
+
+    mode: str = "sparse"  # "sparse" (16x16 grid, paper) | "dense" (every masked pixel, FreeZe-style)
+    grid_size: int = 16
+    n_dense_points: int = 3000  # P_T^dense
+    dense_max_points: int = 3000  # cap for the "dense" baseline's feature points
+    crop_size: int = 224  # crop resized to this for the visual backbone
+    depth_outlier_rel: float = 1.0  # drop masked depth farther than this * diameter from the median
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    """Correspondences and RANSAC."""
+
+    k: int = 10
+    ransac_iterations: int = 10000
+    tau_inlier_rel: float = 0.03  # x diameter
+    edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
+    score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)
+    batch_size: int = 10000
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    """ICP refinement and final score."""
+
+    icp_max_iterations: int = 30
+    icp_max_corr_rel: float = 0.05  # ICP correspondence distance, x diameter
+    tau_icp_rel: float = 0.03  # S_ICP threshold, x diameter
+    alpha: float = 1.0
+    beta: float = 1.0
+    gamma: float = 1.0
+    score: str = "feature"  # "feature" (S_feat) | "inliers" (inlier ratios instead of S_feat)
+
+
+@dataclass(frozen=True)
+class NMSConfig:
+    """Non-maximum suppression over translations."""
+
+    dist_rel: float = 0.1  # suppress if translations closer than this x diameter
+
+
+@dataclass(frozen=True)
+class BackendConfig:
+    """Feature backends, by registered name, with their options."""
+
+    visual: str = "xfeat"  # "xfeat" | "dinov2"
+    geometric: str = "fpfh"  # "fpfh" | "gedi"
+    dinov2_checkpoint: str = ""  # local path (torch-hub dir or .pth); required for dinov2
+    dinov2_arch: str = "vitl14"
+    dinov2_layer: int = 18
+    gedi_checkpoint: str = ""  # local path; required for gedi
+    device: str = "cpu"
+
+
+@dataclass(frozen=True)
+class MethodConfig:
+    """The whole FreeZeV2 configuration."""
+
+    name: str = "freezev2"
+    task: str = "localization"  # "localization" | "detection"
+    seed: int = 0
+    ingestion: IngestionConfig = field(default_factory=IngestionConfig)
+    backends: BackendConfig = field(default_factory=BackendConfig)
+    query: QueryConfig = field(default_factory=QueryConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    refinement: RefinementConfig = field(default_factory=RefinementConfig)
+    nms: NMSConfig = field(default_factory=NMSConfig)

@@ -1,0 +1,204 @@
+"""Offscreen rendering of object models (colour, depth in mm, instance masks) over pyrender.
+
+One ``Renderer`` owns one EGL context and a pyrender scene; meshes are uploaded once (cached
+by key) and only their poses change between calls, so rendering many views or many
+estimates costs no context or buffer set-up. OpenGL contexts are bound to a thread: use one
+renderer per thread (``get_renderer`` keeps a cached one per thread and image size).
+
+Frames: poses are BOP's model-to-camera ``x_cam = R @ x_model + t`` (mm) in the OpenCV camera
+frame (x right, y down, z forward); the OpenGL flip is done here.
+"""
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from .mesh import Mesh
+
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+os.environ.setdefault("EGL_PLATFORM", "surfaceless")
+if not hasattr(np, "infty"):  # pyrender 0.1.45 still uses np.infty (removed in numpy 2)
+    np.infty = np.inf  # type: ignore[attr-defined]
+
+_CV_TO_GL = np.diag([1.0, -1.0, -1.0, 1.0])
+# Depth precision of a 24-bit z-buffer is about z^2 / (znear * 2^24): 0.001 mm at 450 mm with
+# znear = 10 mm. Nothing closer than znear is drawn.
+ZNEAR_MM = 10.0
+ZFAR_MM = 30000.0
+
+
+@dataclass(frozen=True)
+class RenderResult:
+    """Output of ``Renderer.render``.
+
+    color: (H, W, 3) uint8 or None; depth: (H, W) float32 z-depth in mm (0 = background) or None;
+    masks: per object (H, W) bool silhouettes, each as if alone (unoccluded), or None;
+    visib_label: (H, W) int16, index of the visible object per pixel, -1 for background, or None.
+    """
+
+    color: np.ndarray | None
+    depth: np.ndarray | None
+    masks: list | None
+    visib_label: np.ndarray | None
+
+
+class Renderer:
+    """An offscreen renderer of fixed image size (width, height) in pixels."""
+
+    def __init__(self, width: int, height: int, znear: float = ZNEAR_MM, zfar: float = ZFAR_MM):
+        import pyrender  # imported late: PYOPENGL_PLATFORM must be set first
+
+        self._pyrender = pyrender
+        self.width = int(width)
+        self.height = int(height)
+        self.znear = float(znear)
+        self.zfar = float(zfar)
+        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        self._scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.full(3, 0.5))
+        self._meshes: dict = {}
+        self._cam_node = None
+        self._light_node = None
+        self._obj_nodes: list = []
+
+    # ------------------------------------------------------------------ meshes
+    def has_mesh(self, key) -> bool:
+        return key in self._meshes
+
+    def add_mesh(self, key, mesh: Mesh) -> None:
+        """Upload ``mesh`` under ``key`` once; later calls with the same key are no-ops."""
+        if key in self._meshes:
+            return
+        import trimesh
+
+        pr = self._pyrender
+        colors = mesh.vertex_colors
+        if colors is None:
+            colors = np.full((mesh.n_vertices, 3), 180, dtype=np.uint8)
+        faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
+        if len(faces) == 0:
+            raise ValueError(f"Renderer.add_mesh({key!r}): the mesh has no faces to render")
+        tm = trimesh.Trimesh(
+            vertices=np.asarray(mesh.vertices, dtype=np.float64),
+            faces=faces,
+            vertex_colors=np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1),
+            process=False,
+        )
+        if mesh.normals is not None:
+            tm.vertex_normals = np.asarray(mesh.normals, dtype=np.float64)
+        material = pr.MetallicRoughnessMaterial(metallicFactor=0.0, roughnessFactor=0.9, baseColorFactor=np.ones(4))
+        self._meshes[key] = pr.Mesh.from_trimesh(tm, material=material, smooth=True)
+
+    # ------------------------------------------------------------------ rendering
+    def _setup(self, objects, K, light_intensity, ambient, bg_color, light_dir_cam):
+        pr = self._pyrender
+        scene = self._scene
+        for node in self._obj_nodes:
+            scene.remove_node(node)
+        self._obj_nodes = []
+        K = np.asarray(K, dtype=np.float64)
+        cam = pr.IntrinsicsCamera(fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], znear=self.znear, zfar=self.zfar)
+        if self._cam_node is not None:
+            scene.remove_node(self._cam_node)
+        self._cam_node = scene.add(cam, pose=np.eye(4))
+        if self._light_node is not None:
+            scene.remove_node(self._light_node)
+        # Directional light in camera coordinates (default: from the camera, a headlight).
+        d = np.asarray(light_dir_cam if light_dir_cam is not None else (0.0, 0.0, 1.0), dtype=np.float64)
+        d = d / np.linalg.norm(d)
+        z_gl = -(_CV_TO_GL[:3, :3] @ d)  # pyrender lights shine along their -z axis
+        x_gl = np.cross([0.0, 1.0, 0.0], z_gl)
+        if np.linalg.norm(x_gl) < 1e-6:
+            x_gl = np.array([1.0, 0.0, 0.0])
+        x_gl /= np.linalg.norm(x_gl)
+        y_gl = np.cross(z_gl, x_gl)
+        pose = np.eye(4)
+        pose[:3, :3] = np.stack([x_gl, y_gl, z_gl], axis=1)
+        self._light_node = scene.add(pr.DirectionalLight(color=np.ones(3), intensity=float(light_intensity)), pose=pose)
+        scene.ambient_light = np.full(3, float(ambient))
+        scene.bg_color = np.concatenate([np.asarray(bg_color, dtype=np.float64) / 255.0, [1.0]])
+        for key, R, t in objects:
+            if key not in self._meshes:
+                raise KeyError(f"Renderer: no mesh added under key {key!r}; call add_mesh first")
+            T = np.eye(4)
+            T[:3, :3] = np.asarray(R, dtype=np.float64).reshape(3, 3)
+            T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+            self._obj_nodes.append(scene.add(self._meshes[key], pose=_CV_TO_GL @ T))
+
+    def render(
+        self,
+        objects: list,
+        K: np.ndarray,
+        *,
+        color: bool = True,
+        depth: bool = True,
+        masks: bool = False,
+        light_intensity: float = 3.0,
+        ambient: float = 0.5,
+        bg_color=(0, 0, 0),
+        light_dir_cam=None,
+    ) -> RenderResult:
+        """Render ``objects`` = [(key, R (3,3), t (3,) mm), ...] with intrinsics ``K`` (3, 3).
+
+        ``masks=True`` adds each object's unoccluded silhouette (one depth-only pass per
+        object) and the visible-object label map.
+        """
+        pr = self._pyrender
+        objects = list(objects)
+        self._setup(objects, K, light_intensity, ambient, bg_color, light_dir_cam)
+        col = dep = None
+        if color:
+            c, d = self._renderer.render(self._scene, flags=pr.RenderFlags.NONE)
+            col = np.ascontiguousarray(c[:, :, :3])
+            dep = np.ascontiguousarray(d, dtype=np.float32) if depth else None
+        elif depth or masks:
+            dep = np.ascontiguousarray(self._renderer.render(self._scene, flags=pr.RenderFlags.DEPTH_ONLY), dtype=np.float32)
+        obj_masks = label = None
+        if masks:
+            obj_masks = []
+            label = np.full((self.height, self.width), -1, dtype=np.int16)
+            best = np.full((self.height, self.width), np.inf, dtype=np.float32)
+            scene = self._scene
+            for node in self._obj_nodes:
+                scene.remove_node(node)
+            for i, node in enumerate(self._obj_nodes):
+                scene.add_node(node)
+                d_i = np.asarray(self._renderer.render(scene, flags=pr.RenderFlags.DEPTH_ONLY), dtype=np.float32)
+                scene.remove_node(node)
+                m = d_i > 0
+                obj_masks.append(m)
+                closer = m & (d_i < best)
+                best[closer] = d_i[closer]
+                label[closer] = i
+            for node in self._obj_nodes:
+                scene.add_node(node)
+            if dep is None:
+                dep = np.where(np.isfinite(best), best, 0).astype(np.float32)
+        if not depth:
+            dep = None
+        return RenderResult(col, dep, obj_masks, label)
+
+    def render_depth(self, key, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
+        """(H, W) float32 z-depth in mm of one object alone (0 = background)."""
+        return self.render([(key, R, t)], K, color=False, depth=True).depth
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.delete()
+            self._renderer = None
+
+
+_local = threading.local()
+
+
+def get_renderer(width: int, height: int) -> Renderer:
+    """A renderer of this size cached per thread (OpenGL contexts are thread-bound)."""
+    cache = getattr(_local, "renderers", None)
+    if cache is None:
+        cache = _local.renderers = {}
+    key = (int(width), int(height))
+    if key not in cache:
+        cache[key] = Renderer(*key)
+    return cache[key]

@@ -17,7 +17,8 @@ OUT ?= out
 EXPERIMENT ?= bopbench
 SYNTH_ROOT ?= ./data/synth-default
 
-STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | sha1sum | cut -c1-12)
+# The stamp depends on pyproject.toml and on this checkout's path (the install is editable).
+STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; echo $(CURDIR)) | sha1sum | cut -c1-12)
 
 .PHONY: setup test perf bench report ui clean sysdeps
 
@@ -44,7 +45,7 @@ test: setup
 	$(PY) -m pytest -q $(PYTEST_ARGS)
 
 perf: setup
-	$(PY) -m bopbench.pipelines.perf $(PERF_ARGS)
+	$(PY) benchmarks/run_all.py $(PERF_ARGS)
 
 bench: setup
 	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \

@@ -1,0 +1,254 @@
+"""The BOP results CSV: ``scene_id,im_id,obj_id,score,R,t,time``.
+
+One row per pose estimate. ``R``: 9 numbers, space-separated, row-major (model -> camera);
+``t``: 3 numbers, mm; ``time``: seconds spent on the whole image (the same on every row of an
+image; -1 if unknown). File names follow ``<method>_<dataset>-<split>.csv`` where the method
+name has no underscore (the BOP server splits names on ``_``).
+
+Reading is vectorised (pandas + numpy): about 100k rows per second-ish on one core. Every bad
+row raises :class:`DataError` naming the file and its 1-based line number (header = line 1).
+"""
+from __future__ import annotations
+
+import csv
+import io
+import re
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.datasets.types import Estimate
+
+COLUMNS = ("scene_id", "im_id", "obj_id", "score", "R", "t", "time")
+# Largest allowed |R^T R - I| element (and |det R - 1|): rotations are written with finite
+# precision (the BOP toolkit writes ~8 significant digits), so an exact check would reject
+# valid files; 1e-3 still rejects anything that is not a rotation to ~0.06 degree.
+ROT_ORTHO_TOL = 1e-3
+# Largest allowed time difference (s) between the rows of one image in check_times.
+TIME_TOL = 1e-6
+
+
+def results_filename(method: str, dataset: str, split: str = "test") -> str:
+    """``<method>_<dataset>-<split>.csv`` (BOP naming); the method may not contain ``_``."""
+    if not method or "_" in method:
+        raise ConfigError(f"method name {method!r}: must be non-empty and contain no '_' "
+                          "(BOP splits result file names on '_'); use '-' instead")
+    if not dataset or "_" in dataset or "-" in dataset:
+        raise ConfigError(f"dataset name {dataset!r}: must be non-empty, without '_' or '-'")
+    if not split:
+        raise ConfigError("split: must be non-empty (e.g. 'test')")
+    return f"{method}_{dataset}-{split}.csv"
+
+
+def parse_results_filename(name: str | Path) -> tuple[str, str, str]:
+    """Inverse of :func:`results_filename`: ``'m_tless-test.csv' -> ('m', 'tless', 'test')``."""
+    stem = Path(name).name
+    m = re.fullmatch(r"([^_]+)_([^_\-]+)-(.+)\.csv", stem)
+    if not m:
+        raise DataError(f"{name}: result file name must be <method>_<dataset>-<split>.csv "
+                        "(method without '_')")
+    return m.group(1), m.group(2), m.group(3)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+def _fail(path: Path, line: int, msg: str):
+    raise DataError(f"{path} line {line}: {msg}")
+
+
+def _header(path: Path, text: str) -> list[str]:
+    first = text.split("\n", 1)[0].strip("\r\ufeff ")
+    if not first:
+        _fail(path, 1, f"empty header; expected '{','.join(COLUMNS)}'")
+    cols = [c.strip() for c in first.split(",")]
+    seen = set()
+    for c in cols:
+        if c in seen:
+            _fail(path, 1, f"duplicate column '{c}'")
+        seen.add(c)
+    unknown = [c for c in cols if c not in COLUMNS]
+    if unknown:
+        _fail(path, 1, f"unknown column(s) {', '.join(repr(c) for c in unknown)}; "
+                       f"expected '{','.join(COLUMNS)}'")
+    missing = [c for c in COLUMNS if c not in seen]
+    if missing:
+        _fail(path, 1, f"missing column(s) {', '.join(missing)}; expected '{','.join(COLUMNS)}'")
+    return cols
+
+
+def _numeric(path: Path, col: pd.Series, lines: np.ndarray, name: str, integer: bool) -> np.ndarray:
+    vals = pd.to_numeric(col.str.strip(), errors="coerce").to_numpy(dtype=np.float64)
+    bad = ~np.isfinite(vals)
+    if bad.any():
+        i = int(np.argmax(bad))
+        raw = col.iloc[i]
+        what = "NaN/Inf" if raw.strip().lower().lstrip("+-") in ("nan", "inf", "infinity") else "not a number"
+        _fail(path, int(lines[i]), f"column '{name}' value {raw!r} is {what}")
+    if integer:
+        bad = vals != np.round(vals)
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, int(lines[i]), f"column '{name}' value {col.iloc[i]!r} is not an integer")
+        return vals.astype(np.int64)
+    return vals
+
+
+def _vectors(path: Path, col: pd.Series, lines: np.ndarray, name: str, n: int) -> np.ndarray:
+    parts = col.str.split()
+    counts = parts.str.len().to_numpy()
+    bad = counts != n
+    if bad.any():
+        i = int(np.argmax(bad))
+        _fail(path, int(lines[i]), f"column '{name}' has {counts[i]} numbers, expected {n} "
+                                   f"(space-separated{', row-major' if n == 9 else ''})")
+    try:
+        flat = np.array(" ".join(col.tolist()).split(), dtype=np.float64)
+    except ValueError:
+        for i, toks in enumerate(parts):
+            for tok in toks:
+                try:
+                    float(tok)
+                except ValueError:
+                    _fail(path, int(lines[i]), f"column '{name}' value {tok!r} is not a number")
+        raise
+    arr = flat.reshape(len(col), n)
+    bad = ~np.isfinite(arr).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        _fail(path, int(lines[i]), f"column '{name}' contains NaN/Inf: {col.iloc[i]!r}")
+    return arr
+
+
+def read_results_table(path: Path | str, obj_ids: Iterable[int] | None = None,
+                       rot_tol: float = ROT_ORTHO_TOL) -> dict[str, np.ndarray]:
+    """Read and validate a results CSV into column arrays.
+
+    Returns:
+        ``{"scene_id", "im_id", "obj_id": (N,) int64, "score": (N,) float64,
+        "R": (N, 3, 3) float64, "t": (N, 3) float64 mm, "time": (N,) float64 s,
+        "line": (N,) int64 (1-based line of each row)}``.
+    Raises:
+        DataError naming the file and line: missing/duplicate/unknown columns, wrong field
+        count, non-numeric values, NaN/Inf, R or t with the wrong number of values, R not a
+        rotation within ``rot_tol``, obj_id not in ``obj_ids`` (when given).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: results file not found") from None
+    cols = _header(path, text)
+    try:
+        df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, skip_blank_lines=False,
+                         skipinitialspace=True, engine="c")
+    except pd.errors.ParserError as e:
+        m = re.search(r"line (\d+), saw (\d+)", str(e))
+        if m:
+            _fail(path, int(m.group(1)), f"{m.group(2)} fields, expected {len(cols)} ({','.join(cols)})")
+        raise DataError(f"{path}: cannot parse CSV: {e}") from None
+    lines = np.arange(2, len(df) + 2)
+    blank = (df == "").all(axis=1).to_numpy() if len(df) else np.zeros(0, bool)
+    if blank.any():
+        df = df[~blank].reset_index(drop=True)
+        lines = lines[~blank]
+    empty = (df == "").to_numpy()
+    if empty.any():
+        r, c = np.argwhere(empty)[0]
+        _fail(path, int(lines[r]), f"column '{df.columns[c]}' is empty (too few fields?)")
+    out: dict[str, np.ndarray] = {"line": lines.astype(np.int64)}
+    for name in ("scene_id", "im_id", "obj_id"):
+        out[name] = _numeric(path, df[name], lines, name, integer=True)
+    for name in ("score", "time"):
+        out[name] = _numeric(path, df[name], lines, name, integer=False)
+    R = _vectors(path, df["R"], lines, "R", 9).reshape(-1, 3, 3)
+    out["R"] = R
+    out["t"] = _vectors(path, df["t"], lines, "t", 3)
+    if len(R):
+        dev = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
+        det = np.linalg.det(R)
+        bad = (dev > rot_tol) | (np.abs(det - 1.0) > rot_tol)
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, int(lines[i]), f"R is not a rotation matrix (max |R^T R - I| = {dev[i]:.2e}, "
+                                       f"det = {det[i]:.4f}; tolerance {rot_tol:g})")
+    bad = (out["time"] < 0) & (out["time"] != -1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        _fail(path, int(lines[i]), f"time {out['time'][i]} is negative (use -1 for unknown)")
+    if obj_ids is not None:
+        known = np.array(sorted(int(o) for o in obj_ids), dtype=np.int64)
+        bad = ~np.isin(out["obj_id"], known)
+        if bad.any():
+            i = int(np.argmax(bad))
+            _fail(path, int(lines[i]), f"obj_id {out['obj_id'][i]} is not an object of the dataset "
+                                       f"(known: {', '.join(map(str, known[:20]))}{' ...' if len(known) > 20 else ''})")
+    return out
+
+
+def read_results_csv(path: Path | str, obj_ids: Iterable[int] | None = None,
+                     rot_tol: float = ROT_ORTHO_TOL) -> list[Estimate]:
+    """Read and validate a BOP results CSV into :class:`Estimate` records (file order).
+
+    See :func:`read_results_table` for the checks; ``obj_ids`` (e.g. ``ds.obj_ids``)
+    additionally rejects unknown objects.
+    """
+    tab = read_results_table(path, obj_ids, rot_tol)
+    sc, im, ob = tab["scene_id"].tolist(), tab["im_id"].tolist(), tab["obj_id"].tolist()
+    score, time = tab["score"].tolist(), tab["time"].tolist()
+    R, t = tab["R"], tab["t"]
+    return [Estimate(scene_id=sc[i], im_id=im[i], obj_id=ob[i], score=score[i], R=R[i], t=t[i], time=time[i])
+            for i in range(len(sc))]
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing / checks
+# ---------------------------------------------------------------------------------------------
+
+def _fmt(x: float) -> str:
+    return repr(float(x))
+
+
+def write_results_csv(path: Path | str, estimates: Iterable[Estimate]) -> Path:
+    """Write estimates as a BOP results CSV (floats in shortest round-trip form; file order kept).
+
+    Raises DataError for NaN/Inf values or R/t of the wrong size, naming the estimate index.
+    """
+    path = Path(path)
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(COLUMNS)
+    for i, e in enumerate(estimates):
+        R = np.asarray(e.R, dtype=np.float64).reshape(-1)
+        t = np.asarray(e.t, dtype=np.float64).reshape(-1)
+        if R.size != 9 or t.size != 3:
+            raise DataError(f"{path}: estimate {i}: R must have 9 values and t 3, got {R.size} and {t.size}")
+        vals = np.concatenate([R, t, [e.score, e.time]])
+        if not np.all(np.isfinite(vals)):
+            raise DataError(f"{path}: estimate {i} (scene {e.scene_id}, im {e.im_id}, obj {e.obj_id}) "
+                            "has NaN/Inf in score, R, t or time")
+        w.writerow([int(e.scene_id), int(e.im_id), int(e.obj_id), _fmt(e.score),
+                    " ".join(map(_fmt, R)), " ".join(map(_fmt, t)), _fmt(e.time)])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(buf.getvalue(), encoding="utf-8")
+    return path
+
+
+def check_times(estimates: Iterable[Estimate], path: object = "results") -> dict[tuple[int, int], float]:
+    """Check that all estimates of one image carry the same ``time``; return ``{(scene, im): time}``.
+
+    Raises DataError naming the image (and ``path``) when two rows of an image differ by more
+    than ``TIME_TOL`` seconds.
+    """
+    times: dict[tuple[int, int], float] = {}
+    for e in estimates:
+        key = (int(e.scene_id), int(e.im_id))
+        prev = times.setdefault(key, float(e.time))
+        if abs(prev - float(e.time)) > TIME_TOL:
+            raise DataError(f"{path}: scene {key[0]} image {key[1]} has different times on its rows "
+                            f"({prev} and {e.time}); BOP needs one time per image (the whole image's run time)")
+    return times

@@ -1,0 +1,252 @@
+"""Tracked runs, read back from MLflow as plain records.
+
+The reports are built from tracked runs only (they never re-run anything). The schema is the
+one ``bopbench.pipelines`` writes (docs/CONTRACTS.md, "MLflow schema"): one parent run per
+bench (tag ``bopbench.role=parent``) and one child run per dataset x ensemble x config (tag
+``bopbench.role=child``, tags ``dataset``, ``ensemble``, ``config``, ``task``), with metrics
+``AR``/``AP``, ``recall_obj_<obj_id>``, ``sec_per_image_<stage>``,
+``sec_per_object_query_caching``, ``mean_time`` (s per image) and ``fps``.
+
+Only :func:`load_runs` talks to MLflow (through an ``MlflowClient``, never the module-level
+``mlflow`` globals); everything downstream works on :class:`RunRecord` lists, so the figures
+can be tested without a tracking store.
+"""
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass, field
+
+from bopbench.core.errors import BopbenchError
+
+ROLE_TAG = "bopbench.role"
+PARENT_TAG = "mlflow.parentRunId"
+
+STAGES: tuple[str, ...] = ("ingestion", "target_features", "matching", "refinement", "nms")
+"""Online stages whose ``sec_per_image_<stage>`` metrics make up the stage-time breakdown."""
+
+QUERY_CACHING_METRIC = "sec_per_object_query_caching"
+RECALL_PREFIX = "recall_obj_"
+MISSING = "—"
+"""How a missing value is written in tables and hover texts."""
+
+_RUN_ID_RE = re.compile(r"^[0-9a-f]{32}$")
+_MAX_RESULTS = 50_000
+
+
+class ReportError(BopbenchError):
+    """The report cannot be built: unknown experiment, bad filter, no matching runs, ..."""
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    """One tracked child run (one dataset x segmentation ensemble x config).
+
+    Attributes:
+        run_id: MLflow run id (32 hex characters).
+        run_name: MLflow run name ("" when none).
+        dataset: ``dataset`` tag (BOP dataset name, e.g. ``synth``, ``tless``); "?" if absent.
+        ensemble: ``ensemble`` tag, segmenters joined by "+" (e.g. ``tight+bloated``); "?" if absent.
+        config: ``config`` tag (preset name); "?" if absent.
+        task: ``task`` tag (``bop19`` / ``bop24``); "bop19" if absent.
+        metrics: latest value of every metric; NaN / inf values are dropped (treated as missing).
+        params: the run's params (strings).
+        tags: the run's tags (strings).
+        start_time: run start, ms since the epoch (0 if unknown).
+        parent_run_id: ``mlflow.parentRunId`` tag or None.
+    """
+
+    run_id: str
+    run_name: str
+    dataset: str
+    ensemble: str
+    config: str
+    task: str
+    metrics: dict = field(default_factory=dict)
+    params: dict = field(default_factory=dict)
+    tags: dict = field(default_factory=dict)
+    start_time: int = 0
+    parent_run_id: str | None = None
+
+    @property
+    def members(self) -> tuple[str, ...]:
+        """Segmenters of the ensemble, e.g. ``("tight", "bloated")`` for ``tight+bloated``."""
+        return tuple(s for s in self.ensemble.split("+") if s)
+
+    @property
+    def is_union(self) -> bool:
+        """True when the ensemble unites two or more segmenters."""
+        return len(self.members) > 1
+
+    @property
+    def score_name(self) -> str:
+        """``AR`` (BOP19 tasks) or ``AP`` (BOP24 tasks), whichever this run reports."""
+        if "AR" in self.metrics:
+            return "AR"
+        if "AP" in self.metrics:
+            return "AP"
+        return "AP" if self.task == "bop24" else "AR"
+
+    @property
+    def score(self) -> float | None:
+        """The run's main accuracy (AR or AP, in [0, 1]) or None when not logged."""
+        return self.metrics.get(self.score_name)
+
+    @property
+    def sec_per_image(self) -> float | None:
+        """Mean time per image in seconds (``mean_time``, else ``1 / fps``) or None."""
+        t = self.metrics.get("mean_time")
+        if t is not None and t > 0:
+            return t
+        fps = self.metrics.get("fps")
+        if fps is not None and fps > 0:
+            return 1.0 / fps
+        return None
+
+    @property
+    def fps(self) -> float | None:
+        """Images per second (``fps``, else ``1 / mean_time``) or None."""
+        fps = self.metrics.get("fps")
+        if fps is not None and fps > 0:
+            return fps
+        t = self.metrics.get("mean_time")
+        if t is not None and t > 0:
+            return 1.0 / t
+        return None
+
+    @property
+    def method(self) -> str:
+        """``ensemble · config``: what a row of the per-dataset table stands for."""
+        return f"{self.ensemble} · {self.config}"
+
+    @property
+    def label(self) -> str:
+        """Short human label ``dataset · ensemble · config``."""
+        return f"{self.dataset} · {self.ensemble} · {self.config}"
+
+    def recalls(self) -> dict[int, float]:
+        """Per-object recall ``{obj_id: recall in [0, 1]}`` from the ``recall_obj_<id>`` metrics."""
+        out: dict[int, float] = {}
+        for key, value in self.metrics.items():
+            if key.startswith(RECALL_PREFIX):
+                suffix = key[len(RECALL_PREFIX):]
+                if suffix.isdigit():
+                    out[int(suffix)] = value
+        return dict(sorted(out.items()))
+
+
+def unique_labels(runs: list[RunRecord]) -> dict[str, str]:
+    """``{run_id: label}`` where labels that would collide get the short run id appended."""
+    counts: dict[str, int] = {}
+    for r in runs:
+        counts[r.label] = counts.get(r.label, 0) + 1
+    return {r.run_id: r.label if counts[r.label] == 1 else f"{r.label} [{r.run_id[:7]}]" for r in runs}
+
+
+def latest_per_key(runs: list[RunRecord]) -> list[RunRecord]:
+    """Keep the newest run for each (task, dataset, ensemble, config); order by first appearance.
+
+    Repeated benches log the same combination again; tables and ensemble comparisons use the
+    latest one, while the scatter shows every run.
+    """
+    best: dict[tuple, RunRecord] = {}
+    order: list[tuple] = []
+    for r in runs:
+        key = (r.task, r.dataset, r.ensemble, r.config)
+        if key not in best:
+            order.append(key)
+            best[key] = r
+        elif r.start_time > best[key].start_time:
+            best[key] = r
+    return [best[k] for k in order]
+
+
+def fmt(value: float | None, digits: int = 3) -> str:
+    """Format a metric for display; None (missing) becomes an em dash."""
+    if value is None:
+        return MISSING
+    return f"{value:.{digits}f}"
+
+
+def _finite_metrics(metrics: dict) -> dict[str, float]:
+    out = {}
+    for key, value in metrics.items():
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            continue
+        if math.isfinite(v):
+            out[key] = v
+    return out
+
+
+def _filter_string(runs_filter: str | None) -> str:
+    base = f"tags.`{ROLE_TAG}` = 'child'"
+    if runs_filter is None or not runs_filter.strip():
+        return base
+    f = runs_filter.strip()
+    if _RUN_ID_RE.match(f):  # a parent run id: that bench's children
+        return f"{base} and tags.`{PARENT_TAG}` = '{f}'"
+    return f"{base} and {f}"
+
+
+def load_runs(tracking_uri: str, experiment: str = "bopbench", runs_filter: str | None = None) -> list[RunRecord]:
+    """Read the child runs of ``experiment`` from the tracking store at ``tracking_uri``.
+
+    Args:
+        tracking_uri: MLflow tracking URI, e.g. ``sqlite:///out/mlflow.db``.
+        experiment: experiment name.
+        runs_filter: None (all child runs), a 32-hex parent run id (the children of that bench),
+            or an MLflow search filter ANDed with the child-role condition, e.g.
+            ``"tags.dataset = 'synth' and metrics.AR > 0.5"``.
+
+    Returns:
+        The matching runs, oldest first.
+
+    Raises:
+        ReportError: unknown experiment, invalid filter, or no run matches.
+    """
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking_uri)
+    try:
+        exp = client.get_experiment_by_name(experiment)
+    except MlflowException as exc:
+        raise ReportError(f"tracking store {tracking_uri!r}: cannot be read ({exc}); "
+                          "pass --tracking-uri pointing at the bench's store, e.g. sqlite:///out/mlflow.db") from exc
+    if exp is None:
+        try:
+            known = sorted(e.name for e in client.search_experiments())
+        except MlflowException:
+            known = []
+        raise ReportError(f"tracking store {tracking_uri!r}: no experiment named {experiment!r} "
+                          f"(known: {', '.join(known) or 'none'}); run `bopbench bench` first or pass --experiment")
+    filter_string = _filter_string(runs_filter)
+    try:
+        found = client.search_runs([exp.experiment_id], filter_string=filter_string,
+                                   max_results=_MAX_RESULTS, order_by=["attributes.start_time ASC"])
+    except MlflowException as exc:
+        raise ReportError(f"--runs {runs_filter!r}: not a valid MLflow filter ({exc}); "
+                          "example: \"tags.dataset = 'synth' and tags.config = 'fast'\"") from exc
+    if not found:
+        what = "no child runs" if not runs_filter else f"no child runs match --runs {runs_filter!r}"
+        raise ReportError(f"experiment {experiment!r} in {tracking_uri!r}: {what} "
+                          f"(child runs carry the tag {ROLE_TAG}=child); nothing to report")
+    records = []
+    for run in found:
+        tags = dict(run.data.tags)
+        records.append(RunRecord(
+            run_id=run.info.run_id,
+            run_name=run.info.run_name or "",
+            dataset=tags.get("dataset", "?"),
+            ensemble=tags.get("ensemble", "?"),
+            config=tags.get("config", "?"),
+            task=tags.get("task", "bop19"),
+            metrics=_finite_metrics(run.data.metrics),
+            params=dict(run.data.params),
+            tags=tags,
+            start_time=int(run.info.start_time or 0),
+            parent_run_id=tags.get(PARENT_TAG),
+        ))
+    return records

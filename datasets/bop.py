@@ -102,6 +102,11 @@ def read_json(path: Path, hint: str = " (is the dataset root right?)") -> Any:
         raise DataError(f"{path}: malformed JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
 
 
+def _loc(ctx: str) -> str:
+    """Location of a JSON value in messages: ``key 5/0/cam_K`` (path of keys), or ``entry 3``."""
+    return ctx if ctx.startswith(("entry", "camera")) else f"key {ctx}"
+
+
 def _int_key(path: Path, key: str, what: str) -> int:
     try:
         return int(key)
@@ -117,9 +122,9 @@ def _dict_by_id(path: Path, data: Any, what: str) -> dict[int, Any]:
 
 def _get(path: Path, rec: Any, key: str, ctx: str) -> Any:
     if not isinstance(rec, dict):
-        raise DataError(f"{path} [{ctx}]: expected a JSON object, got {type(rec).__name__}")
+        raise DataError(f"{path} [{_loc(ctx)}]: expected a JSON object, got {type(rec).__name__}")
     if key not in rec:
-        raise DataError(f"{path} [{ctx}]: missing key '{key}' (has: {', '.join(sorted(rec)) or 'none'})")
+        raise DataError(f"{path} [{_loc(ctx)}]: missing key '{key}' (has: {', '.join(sorted(rec)) or 'none'})")
     return rec[key]
 
 
@@ -127,24 +132,24 @@ def _numbers(path: Path, value: Any, n: int | None, ctx: str) -> np.ndarray:
     """A flat list of ``n`` finite numbers -> float64 (n,) array."""
     if not isinstance(value, (list, tuple)) or any(
             isinstance(v, (bool, list, dict, str)) or v is None for v in value):
-        raise DataError(f"{path} [{ctx}]: expected a list of {n or 'some'} numbers, got {value!r:.80}")
+        raise DataError(f"{path} [{_loc(ctx)}]: expected a list of {n or 'some'} numbers, got {value!r:.80}")
     arr = np.asarray(value, dtype=np.float64)
     if n is not None and arr.size != n:
-        raise DataError(f"{path} [{ctx}]: expected {n} numbers, got {arr.size}")
+        raise DataError(f"{path} [{_loc(ctx)}]: expected {n} numbers, got {arr.size}")
     if not np.all(np.isfinite(arr)):
-        raise DataError(f"{path} [{ctx}]: contains NaN or Inf")
+        raise DataError(f"{path} [{_loc(ctx)}]: contains NaN or Inf")
     return arr
 
 
 def _number(path: Path, value: Any, ctx: str, integer: bool = False) -> float | int:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise DataError(f"{path} [{ctx}]: expected a number, got {value!r:.80}")
+        raise DataError(f"{path} [{_loc(ctx)}]: expected a number, got {value!r:.80}")
     if integer:
         if float(value) != int(value):
-            raise DataError(f"{path} [{ctx}]: expected an integer, got {value!r}")
+            raise DataError(f"{path} [{_loc(ctx)}]: expected an integer, got {value!r}")
         return int(value)
     if not np.isfinite(value):
-        raise DataError(f"{path} [{ctx}]: expected a finite number, got {value!r}")
+        raise DataError(f"{path} [{_loc(ctx)}]: expected a finite number, got {value!r}")
     return float(value)
 
 
@@ -153,27 +158,27 @@ def parse_models_info(path: Path) -> dict[int, ObjectInfo]:
     data = _dict_by_id(path, read_json(path, " (is the dataset root right?)"), "obj_id")
     out: dict[int, ObjectInfo] = {}
     for oid, rec in sorted(data.items()):
-        ctx = f"'{oid}'"
-        diameter = _number(path, _get(path, rec, "diameter", ctx), f"{ctx}.diameter")
+        ctx = f"{oid}"
+        diameter = _number(path, _get(path, rec, "diameter", ctx), f"{ctx}/diameter")
         if diameter <= 0:
-            raise DataError(f"{path} [{ctx}.diameter]: expected a positive diameter (mm), got {diameter}")
-        mins = np.array([_number(path, _get(path, rec, f"min_{a}", ctx), f"{ctx}.min_{a}") for a in "xyz"])
-        sizes = np.array([_number(path, _get(path, rec, f"size_{a}", ctx), f"{ctx}.size_{a}") for a in "xyz"])
+            raise DataError(f"{path} [{_loc(ctx)}/diameter]: expected a positive diameter (mm), got {diameter}")
+        mins = np.array([_number(path, _get(path, rec, f"min_{a}", ctx), f"{ctx}/min_{a}") for a in "xyz"])
+        sizes = np.array([_number(path, _get(path, rec, f"size_{a}", ctx), f"{ctx}/size_{a}") for a in "xyz"])
         disc = rec.get("symmetries_discrete", [])
         if not isinstance(disc, list):
-            raise DataError(f"{path} [{ctx}.symmetries_discrete]: expected a list of 16-number lists")
+            raise DataError(f"{path} [{_loc(ctx)}/symmetries_discrete]: expected a list of 16-number lists")
         syms_d = tuple(
-            _numbers(path, S, 16, f"{ctx}.symmetries_discrete[{i}]").reshape(4, 4) for i, S in enumerate(disc))
+            _numbers(path, S, 16, f"{ctx}/symmetries_discrete/{i}").reshape(4, 4) for i, S in enumerate(disc))
         cont = rec.get("symmetries_continuous", [])
         if not isinstance(cont, list):
-            raise DataError(f"{path} [{ctx}.symmetries_continuous]: expected a list of {{axis, offset}}")
+            raise DataError(f"{path} [{_loc(ctx)}/symmetries_continuous]: expected a list of {{axis, offset}}")
         syms_c = []
         for i, s in enumerate(cont):
-            c = f"{ctx}.symmetries_continuous[{i}]"
-            axis = _numbers(path, _get(path, s, "axis", c), 3, f"{c}.axis")
+            c = f"{ctx}/symmetries_continuous/{i}"
+            axis = _numbers(path, _get(path, s, "axis", c), 3, f"{c}/axis")
             if np.linalg.norm(axis) == 0:
-                raise DataError(f"{path} [{c}.axis]: axis must be non-zero")
-            offset = _numbers(path, s.get("offset", [0, 0, 0]), 3, f"{c}.offset")
+                raise DataError(f"{path} [{_loc(c)}/axis]: axis must be non-zero")
+            offset = _numbers(path, s.get("offset", [0, 0, 0]), 3, f"{c}/offset")
             syms_c.append({"axis": axis, "offset": offset})
         out[oid] = ObjectInfo(obj_id=oid, diameter=diameter, min_xyz=mins, size_xyz=sizes,
                               symmetries_discrete=syms_d, symmetries_continuous=tuple(syms_c))
@@ -188,18 +193,18 @@ def parse_targets(path: Path, bop24: bool = False) -> list[Target]:
     out = []
     for i, rec in enumerate(data):
         ctx = f"entry {i}"
-        scene_id = _number(path, _get(path, rec, "scene_id", ctx), f"{ctx}.scene_id", integer=True)
-        im_id = _number(path, _get(path, rec, "im_id", ctx), f"{ctx}.im_id", integer=True)
+        scene_id = _number(path, _get(path, rec, "scene_id", ctx), f"{ctx}/scene_id", integer=True)
+        im_id = _number(path, _get(path, rec, "im_id", ctx), f"{ctx}/im_id", integer=True)
         if bop24:
             obj_id = rec.get("obj_id")
             inst = rec.get("inst_count")
-            obj_id = None if obj_id is None else _number(path, obj_id, f"{ctx}.obj_id", integer=True)
-            inst = None if inst is None else _number(path, inst, f"{ctx}.inst_count", integer=True)
+            obj_id = None if obj_id is None else _number(path, obj_id, f"{ctx}/obj_id", integer=True)
+            inst = None if inst is None else _number(path, inst, f"{ctx}/inst_count", integer=True)
         else:
-            obj_id = _number(path, _get(path, rec, "obj_id", ctx), f"{ctx}.obj_id", integer=True)
-            inst = _number(path, _get(path, rec, "inst_count", ctx), f"{ctx}.inst_count", integer=True)
+            obj_id = _number(path, _get(path, rec, "obj_id", ctx), f"{ctx}/obj_id", integer=True)
+            inst = _number(path, _get(path, rec, "inst_count", ctx), f"{ctx}/inst_count", integer=True)
             if inst < 1:
-                raise DataError(f"{path} [{ctx}.inst_count]: expected >= 1, got {inst}")
+                raise DataError(f"{path} [{_loc(ctx)}/inst_count]: expected >= 1, got {inst}")
         out.append(Target(scene_id=scene_id, im_id=im_id, obj_id=obj_id, inst_count=inst))
     return out
 
@@ -213,18 +218,18 @@ def parse_scene_camera(path: Path, default_depth_scale: float | None = None,
     data = _dict_by_id(path, read_json(path), "im_id")
     out = {}
     for im_id, rec in sorted(data.items()):
-        ctx = f"'{im_id}'"
-        K = _numbers(path, _get(path, rec, "cam_K", ctx), 9, f"{ctx}.cam_K").reshape(3, 3)
+        ctx = f"{im_id}"
+        K = _numbers(path, _get(path, rec, "cam_K", ctx), 9, f"{ctx}/cam_K").reshape(3, 3)
         if "depth_scale" in rec or default_depth_scale is None:
-            ds = _number(path, _get(path, rec, "depth_scale", ctx), f"{ctx}.depth_scale")
+            ds = _number(path, _get(path, rec, "depth_scale", ctx), f"{ctx}/depth_scale")
         else:
             ds = default_depth_scale
         if ds <= 0:
-            raise DataError(f"{path} [{ctx}.depth_scale]: expected > 0 (mm per raw depth unit), got {ds}")
+            raise DataError(f"{path} [{_loc(ctx)}/depth_scale]: expected > 0 (mm per raw depth unit), got {ds}")
         R = rec.get("cam_R_w2c")
         t = rec.get("cam_t_w2c")
-        R = None if R is None else _numbers(path, R, 9, f"{ctx}.cam_R_w2c").reshape(3, 3)
-        t = None if t is None else _numbers(path, t, 3, f"{ctx}.cam_t_w2c")
+        R = None if R is None else _numbers(path, R, 9, f"{ctx}/cam_R_w2c").reshape(3, 3)
+        t = None if t is None else _numbers(path, t, 3, f"{ctx}/cam_t_w2c")
         out[im_id] = CameraParams(K=K, depth_scale=ds, R_w2c=R, t_w2c=t, width=width, height=height)
     return out
 
@@ -235,13 +240,13 @@ def parse_scene_gt(path: Path) -> dict[int, list[GTInstance]]:
     out = {}
     for im_id, insts in sorted(data.items()):
         if not isinstance(insts, list):
-            raise DataError(f"{path} ['{im_id}']: expected a list of instances")
+            raise DataError(f"{path} [key {im_id}]: expected a list of instances")
         lst = []
         for k, rec in enumerate(insts):
-            ctx = f"'{im_id}'[{k}]"
-            R = _numbers(path, _get(path, rec, "cam_R_m2c", ctx), 9, f"{ctx}.cam_R_m2c").reshape(3, 3)
-            t = _numbers(path, _get(path, rec, "cam_t_m2c", ctx), 3, f"{ctx}.cam_t_m2c")
-            oid = _number(path, _get(path, rec, "obj_id", ctx), f"{ctx}.obj_id", integer=True)
+            ctx = f"{im_id}/{k}"
+            R = _numbers(path, _get(path, rec, "cam_R_m2c", ctx), 9, f"{ctx}/cam_R_m2c").reshape(3, 3)
+            t = _numbers(path, _get(path, rec, "cam_t_m2c", ctx), 3, f"{ctx}/cam_t_m2c")
+            oid = _number(path, _get(path, rec, "obj_id", ctx), f"{ctx}/obj_id", integer=True)
             lst.append(GTInstance(obj_id=oid, R=R, t=t, inst_idx=k))
         out[im_id] = lst
     return out
@@ -253,15 +258,15 @@ def parse_scene_gt_info(path: Path) -> dict[int, list[GTInfo]]:
     out = {}
     for im_id, infos in sorted(data.items()):
         if not isinstance(infos, list):
-            raise DataError(f"{path} ['{im_id}']: expected a list of instance infos")
+            raise DataError(f"{path} [key {im_id}]: expected a list of instance infos")
         lst = []
         for k, rec in enumerate(infos):
-            ctx = f"'{im_id}'[{k}]"
-            bo = _numbers(path, _get(path, rec, "bbox_obj", ctx), 4, f"{ctx}.bbox_obj")
-            bv = _numbers(path, _get(path, rec, "bbox_visib", ctx), 4, f"{ctx}.bbox_visib")
-            counts = [_number(path, _get(path, rec, key, ctx), f"{ctx}.{key}", integer=True)
+            ctx = f"{im_id}/{k}"
+            bo = _numbers(path, _get(path, rec, "bbox_obj", ctx), 4, f"{ctx}/bbox_obj")
+            bv = _numbers(path, _get(path, rec, "bbox_visib", ctx), 4, f"{ctx}/bbox_visib")
+            counts = [_number(path, _get(path, rec, key, ctx), f"{ctx}/{key}", integer=True)
                       for key in ("px_count_all", "px_count_valid", "px_count_visib")]
-            vf = _number(path, _get(path, rec, "visib_fract", ctx), f"{ctx}.visib_fract")
+            vf = _number(path, _get(path, rec, "visib_fract", ctx), f"{ctx}/visib_fract")
             lst.append(GTInfo(bbox_obj=tuple(int(v) for v in bo), bbox_visib=tuple(int(v) for v in bv),
                               px_count_all=counts[0], px_count_valid=counts[1], px_count_visib=counts[2],
                               visib_fract=vf))
@@ -321,6 +326,13 @@ class BopDataset:
 
     def __repr__(self) -> str:
         return f"BopDataset({str(self.path)!r}, split={self.split!r})"
+
+    def __getstate__(self) -> dict:
+        """Pickle only the location (for Dask workers); caches are rebuilt lazily there."""
+        return {"root": self.root, "name": self.name, "split": self.split}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["root"], state["name"], state["split"])
 
     @property
     def split_type(self) -> str:

@@ -5,12 +5,12 @@ One row per pose estimate. ``R``: 9 numbers, space-separated, row-major (model -
 image; -1 if unknown). File names follow ``<method>_<dataset>-<split>.csv`` where the method
 name has no underscore (the BOP server splits names on ``_``).
 
-Reading is vectorised (pandas + numpy): about 100k rows per second-ish on one core. Every bad
+Reading is vectorised (one all-numeric pandas C parse; a slower string parse runs only to
+locate an error): 100k rows in well under a second. Every bad
 row raises :class:`DataError` naming the file and its 1-based line number (header = line 1).
 """
 from __future__ import annotations
 
-import csv
 import io
 import re
 from collections.abc import Iterable
@@ -66,6 +66,8 @@ def _header(path: Path, text: str) -> list[str]:
     if not first:
         _fail(path, 1, f"empty header; expected '{','.join(COLUMNS)}'")
     cols = [c.strip() for c in first.split(",")]
+    if re.fullmatch(r"[-+0-9.eE]+", cols[0]):
+        _fail(path, 1, f"no header line; the first line must be '{','.join(COLUMNS)}'")
     seen = set()
     for c in cols:
         if c in seen:
@@ -124,25 +126,47 @@ def _vectors(path: Path, col: pd.Series, lines: np.ndarray, name: str, n: int) -
     return arr
 
 
-def read_results_table(path: Path | str, obj_ids: Iterable[int] | None = None,
-                       rot_tol: float = ROT_ORTHO_TOL) -> dict[str, np.ndarray]:
-    """Read and validate a results CSV into column arrays.
+def _parse_fast(text: str, cols: list[str]) -> dict[str, np.ndarray] | None:
+    """All-numeric C parse of a well-formed file (R/t split on spaces); None if anything is off.
 
-    Returns:
-        ``{"scene_id", "im_id", "obj_id": (N,) int64, "score": (N,) float64,
-        "R": (N, 3, 3) float64, "t": (N, 3) float64 mm, "time": (N,) float64 s,
-        "line": (N,) int64 (1-based line of each row)}``.
-    Raises:
-        DataError naming the file and line: missing/duplicate/unknown columns, wrong field
-        count, non-numeric values, NaN/Inf, R or t with the wrong number of values, R not a
-        rotation within ``rot_tol``, obj_id not in ``obj_ids`` (when given).
+    Only used when the whole file parses cleanly; any irregularity (blank lines, quotes,
+    wrong counts, non-numeric or non-finite values) returns None and the slow path reports it.
     """
-    path = Path(path)
+    body = text.split("\n", 1)[1] if "\n" in text else ""
+    body = body.rstrip("\n")
+    if not body or "\n\n" in body or '"' in body or "\r" in body or "\t" in body:
+        return None
+    # every line must have exactly 9 values in R and 3 in t (a row with 8 in R and 4 in t would
+    # otherwise shift silently into the right total count)
+    field = r"[^, ]+"
+    parts = [f"{field}(?: {field}){{8}}" if c == "R" else f"{field}(?: {field}){{2}}" if c == "t" else field
+             for c in cols]
+    if len(re.findall("(?m)^" + ",".join(parts) + "$", body)) != body.count("\n") + 1:
+        return None
+    names = []
+    for c in cols:
+        names += [f"R{i}" for i in range(9)] if c == "R" else [f"t{i}" for i in range(3)] if c == "t" else [c]
     try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise DataError(f"{path}: results file not found") from None
-    cols = _header(path, text)
+        df = pd.read_csv(io.StringIO(body.replace(" ", ",")), header=None, names=names, dtype=np.float64,
+                         engine="c", skip_blank_lines=False, na_filter=False)
+    except (ValueError, pd.errors.ParserError):
+        return None
+    arr = {c: df[c].to_numpy() for c in names}
+    if len(df) != body.count("\n") + 1 or not all(np.isfinite(a).all() for a in arr.values()):
+        return None
+    out: dict[str, np.ndarray] = {"line": np.arange(2, len(df) + 2, dtype=np.int64)}
+    for name in ("scene_id", "im_id", "obj_id"):
+        if (arr[name] != np.round(arr[name])).any():
+            return None
+        out[name] = arr[name].astype(np.int64)
+    out["score"], out["time"] = arr["score"], arr["time"]
+    out["R"] = np.stack([arr[f"R{i}"] for i in range(9)], axis=1).reshape(-1, 3, 3)
+    out["t"] = np.stack([arr[f"t{i}"] for i in range(3)], axis=1)
+    return out
+
+
+def _parse_slow(path: Path, text: str, cols: list[str]) -> dict[str, np.ndarray]:
+    """String-level parse that locates and names the first bad line."""
     try:
         df = pd.read_csv(io.StringIO(text), dtype=str, keep_default_na=False, skip_blank_lines=False,
                          skipinitialspace=True, engine="c")
@@ -165,9 +189,36 @@ def read_results_table(path: Path | str, obj_ids: Iterable[int] | None = None,
         out[name] = _numeric(path, df[name], lines, name, integer=True)
     for name in ("score", "time"):
         out[name] = _numeric(path, df[name], lines, name, integer=False)
-    R = _vectors(path, df["R"], lines, "R", 9).reshape(-1, 3, 3)
-    out["R"] = R
+    out["R"] = _vectors(path, df["R"], lines, "R", 9).reshape(-1, 3, 3)
     out["t"] = _vectors(path, df["t"], lines, "t", 3)
+    return out
+
+
+def read_results_table(path: Path | str, obj_ids: Iterable[int] | None = None,
+                       rot_tol: float = ROT_ORTHO_TOL) -> dict[str, np.ndarray]:
+    """Read and validate a results CSV into column arrays.
+
+    Returns:
+        ``{"scene_id", "im_id", "obj_id": (N,) int64, "score": (N,) float64,
+        "R": (N, 3, 3) float64, "t": (N, 3) float64 mm, "time": (N,) float64 s,
+        "line": (N,) int64 (1-based line of each row)}``.
+    Raises:
+        DataError naming the file and line: missing/duplicate/unknown columns, wrong field
+        count, non-numeric values, NaN/Inf, R or t with the wrong number of values, R not a
+        rotation within ``rot_tol``, obj_id not in ``obj_ids`` (when given).
+    """
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise DataError(f"{path}: results file not found") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise DataError(f"{path}: cannot read results file as UTF-8 text ({e})") from None
+    cols = _header(path, text)
+    out = _parse_fast(text, cols)
+    if out is None:
+        out = _parse_slow(path, text, cols)
+    lines, R = out["line"], out["R"]
     if len(R):
         dev = np.abs(np.einsum("nji,njk->nik", R, R) - np.eye(3)).max(axis=(1, 2))
         det = np.linalg.det(R)
@@ -209,32 +260,34 @@ def read_results_csv(path: Path | str, obj_ids: Iterable[int] | None = None,
 # Writing / checks
 # ---------------------------------------------------------------------------------------------
 
-def _fmt(x: float) -> str:
-    return repr(float(x))
-
-
 def write_results_csv(path: Path | str, estimates: Iterable[Estimate]) -> Path:
     """Write estimates as a BOP results CSV (floats in shortest round-trip form; file order kept).
 
     Raises DataError for NaN/Inf values or R/t of the wrong size, naming the estimate index.
     """
     path = Path(path)
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(COLUMNS)
-    for i, e in enumerate(estimates):
+    est = list(estimates)
+    ids = np.array([[e.scene_id, e.im_id, e.obj_id] for e in est], dtype=np.int64).reshape(-1, 3)
+    vals = np.empty((len(est), 14), dtype=np.float64)
+    for i, e in enumerate(est):
         R = np.asarray(e.R, dtype=np.float64).reshape(-1)
         t = np.asarray(e.t, dtype=np.float64).reshape(-1)
         if R.size != 9 or t.size != 3:
             raise DataError(f"{path}: estimate {i}: R must have 9 values and t 3, got {R.size} and {t.size}")
-        vals = np.concatenate([R, t, [e.score, e.time]])
-        if not np.all(np.isfinite(vals)):
-            raise DataError(f"{path}: estimate {i} (scene {e.scene_id}, im {e.im_id}, obj {e.obj_id}) "
-                            "has NaN/Inf in score, R, t or time")
-        w.writerow([int(e.scene_id), int(e.im_id), int(e.obj_id), _fmt(e.score),
-                    " ".join(map(_fmt, R)), " ".join(map(_fmt, t)), _fmt(e.time)])
+        vals[i, :9], vals[i, 9:12], vals[i, 12], vals[i, 13] = R, t, e.score, e.time
+    bad = ~np.isfinite(vals).all(axis=1)
+    if bad.any():
+        i = int(np.argmax(bad))
+        e = est[i]
+        raise DataError(f"{path}: estimate {i} (scene {e.scene_id}, im {e.im_id}, obj {e.obj_id}) "
+                        "has NaN/Inf in score, R, t or time")
+    rows = [",".join(COLUMNS)]
+    for (sc, im, ob), v in zip(ids.tolist(), vals.tolist()):
+        r = " ".join(map(repr, v[:9]))
+        t = " ".join(map(repr, v[9:12]))
+        rows.append(f"{sc},{im},{ob},{v[12]!r},{r},{t},{v[13]!r}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(buf.getvalue(), encoding="utf-8")
+    path.write_text("\n".join(rows) + "\n", encoding="utf-8")
     return path
 
 

@@ -143,6 +143,11 @@ def unique_labels(runs: list[RunRecord]) -> dict[str, str]:
     return {r.run_id: r.label if counts[r.label] == 1 else f"{r.label} [{r.run_id[:7]}]" for r in runs}
 
 
+def display_order(runs: list[RunRecord]) -> list[RunRecord]:
+    """Runs sorted for display: task, dataset, single segmenters before unions, ensemble, config, time."""
+    return sorted(runs, key=lambda r: (r.task, r.dataset, r.ensemble.count("+"), r.ensemble, r.config, r.start_time))
+
+
 def latest_per_key(runs: list[RunRecord]) -> list[RunRecord]:
     """Keep the newest run for each (task, dataset, ensemble, config); order by first appearance.
 
@@ -250,3 +255,34 @@ def load_runs(tracking_uri: str, experiment: str = "bopbench", runs_filter: str 
             parent_run_id=tags.get(PARENT_TAG),
         ))
     return records
+
+
+def download_results_csv(tracking_uri: str, run_id: str, dst_dir) -> "Path":
+    """Download the run's BOP results CSV artifact (``results/<name>.csv``) into ``dst_dir``.
+
+    Returns:
+        Local path of the CSV.
+
+    Raises:
+        ReportError: the run has no ``results/*.csv`` artifact, or it cannot be downloaded.
+    """
+    from pathlib import Path
+
+    from mlflow.exceptions import MlflowException
+    from mlflow.tracking import MlflowClient
+
+    client = MlflowClient(tracking_uri=tracking_uri)
+    try:
+        listed = client.list_artifacts(run_id, "results")
+    except (MlflowException, OSError) as exc:
+        raise ReportError(f"run {run_id}: cannot list its artifacts 'results/' ({exc})") from exc
+    csvs = sorted(a.path for a in listed if not a.is_dir and a.path.endswith(".csv"))
+    if not csvs:
+        raise ReportError(f"run {run_id}: no results CSV artifact under 'results/' "
+                          "(pipelines log it as results/<method>_<dataset>-<split>.csv)")
+    dst = Path(dst_dir)
+    dst.mkdir(parents=True, exist_ok=True)
+    try:
+        return Path(client.download_artifacts(run_id, csvs[0], str(dst)))
+    except (MlflowException, OSError) as exc:
+        raise ReportError(f"run {run_id}: cannot download artifact {csvs[0]!r} ({exc})") from exc

@@ -36,6 +36,9 @@ class QueryConfig:
     geo_scales: tuple = (0.3, 0.4)  # neighbourhood radii, fraction of the diameter
     geo_dim: int = 32  # per scale; fused dim = 2 * len(geo_scales) * geo_dim
     n_views_batch: int = 18  # views per backbone forward pass
+    crop_size: int = 224  # each view's object crop (square box around the rendered mask) is resized to this
+    geo_voxel_rel: float = 0.04  # geometric support cloud voxel size, x diameter (targets reuse it)
+    normal_radius_rel: float = 0.1  # normal estimation radius for geometric descriptors, x diameter
 
 
 @dataclass(frozen=True)
@@ -48,6 +51,9 @@ class TargetConfig:
     dense_max_points: int = 3000  # cap for the "dense" baseline's feature points
     crop_size: int = 224  # crop resized to this for the visual backbone
     depth_outlier_rel: float = 1.0  # drop masked depth farther than this * diameter from the median
+    mask_background: bool = True  # black out crop pixels outside the mask (query renders have a black background)
+    min_points: int = 3  # fewer feature points than this -> EmptyTargetError
+    vis_rotations: int = 1  # 1 (paper) | 2 | 4: average the crop's visual map over 90-degree rotations
 
 
 @dataclass(frozen=True)
@@ -73,6 +79,8 @@ class RefinementConfig:
     beta: float = 1.0
     gamma: float = 1.0
     score: str = "feature"  # "feature" (S_feat) | "inliers" (inlier ratios instead of S_feat)
+    icp_method: str = "point_to_plane"  # "point_to_plane" (target normals from 20-NN) | "point_to_point"
+    icp_visible_only: bool = True  # ICP sources: only query points facing the camera at the coarse pose
 
 
 @dataclass(frozen=True)

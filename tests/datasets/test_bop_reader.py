@@ -166,3 +166,48 @@ class TestDefaultDetections:
     def test_missing(self, ds):
         with pytest.raises(DataError, match="no detections file 'oracle_tiny-test\\*.json'"):
             ds.default_detections("oracle")
+
+
+class TestInfo:
+    def test_summary_counts(self, tiny_bop, ds):
+        from bopbench.datasets.info import dataset_summary, format_summary
+
+        s = dataset_summary(ds)
+        per_image = [len(v) for sc in tiny_bop.gt.values() for v in sc.values()]
+        assert s["n_scenes"] == 2 and s["n_images"] == len(per_image)
+        assert s["n_targets_bop19"] == len(tiny_bop.targets19) and s["n_targets_bop24"] == len(tiny_bop.targets24)
+        assert s["n_instances"] == sum(per_image)
+        assert s["instances_per_image"] == {"min": min(per_image), "mean": np.mean(per_image), "max": max(per_image)}
+        assert [(o["obj_id"], o["symmetry"]) for o in s["objects"]] == [(1, "discrete"), (7, "continuous")]
+        vf = [i.visib_fract for sc in tiny_bop.gt_info.values() for v in sc.values() for i in v]
+        counts = s["visib_hist"]["counts"]
+        assert len(counts) == 10 and sum(counts) == len(vf)
+        assert counts[int(vf[0] * 10)] == sum(1 for v in vf if int(v * 10) == int(vf[0] * 10))
+        text = format_summary(s)
+        assert "scenes 2" in text and "targets bop19 5" in text and "51.96" in text
+        import re
+
+        hist_lines = [ln for ln in text.splitlines() if re.match(r"\s+\d\.\d-\d\.\d\s+\d+", ln)]
+        assert len(hist_lines) == 10
+        assert [int(ln.split()[1]) for ln in hist_lines] == counts
+        assert any(re.match(r"\s+7\s+51\.96\s+continuous$", ln) for ln in text.splitlines())
+
+    def test_summary_without_gt(self, tiny_bop, ds):
+        from bopbench.datasets.info import dataset_summary, format_summary
+
+        for sid in (1, 3):
+            (tiny_bop.path / "test" / f"{sid:06d}" / "scene_gt.json").unlink()
+            (tiny_bop.path / "test" / f"{sid:06d}" / "scene_gt_info.json").unlink()
+        (tiny_bop.path / "test_targets_bop24.json").unlink()
+        s = dataset_summary(ds)
+        assert s["n_instances"] is None and s["visib_hist"] is None and s["n_targets_bop24"] is None
+        assert "bop24 -" in format_summary(s)
+
+
+def test_pickles_without_caches(tiny_bop, ds):
+    import pickle
+
+    ds.gt(1, 0)
+    ds2 = pickle.loads(pickle.dumps(ds))
+    assert (ds2.path, ds2.split) == (ds.path, ds.split) and ds2._scene_cache == {}
+    assert ds2.gt(1, 0)[0].obj_id == ds.gt(1, 0)[0].obj_id

@@ -1,0 +1,228 @@
+"""The embedded default dataset: a small synthetic BOP dataset named ``synth``, made on the spot.
+
+``generate(out_dir, seed, preset)`` writes ``out_dir/synth/`` in the BOP layout::
+
+    camera.json  dataset_info.md  test_targets_bop19.json  test_targets_bop24.json
+    models/obj_000001.ply ... models_info.json         (binary PLY, mm, normals + vertex colours)
+    models_eval/obj_000001.ply ... models_info.json    (the same shapes, coarser tessellation)
+    test/000001/{rgb,depth,mask,mask_visib}/...  scene_gt.json  scene_gt_info.json  scene_camera.json
+    detections/<segmenter>/<segmenter>_synth-test.json  (oracle, tight, bloated, noisy)
+
+Objects are procedural (``synth_models``), scenes are rendered with the project renderer
+(``synth_scenes``), detections come from simulated segmenters (``synth_segmenters``). The
+output is a pure function of (seed, preset, GENERATOR_VERSION): the same bytes every time.
+"""
+from __future__ import annotations
+
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.core.mesh import save_ply
+from bopbench.datasets import synth_models as sm
+from bopbench.datasets import synth_scenes as ss
+from bopbench.datasets import synth_segmenters as sg
+from bopbench.datasets.bop import image_path, mask_path, model_path, scene_dir
+from bopbench.datasets.detections import write_detections
+from bopbench.datasets.types import CameraParams, Target
+from bopbench.datasets.writer import (write_camera_json, write_depth_png, write_mask_png, write_models_info,
+                                      write_rgb, write_scene_camera, write_scene_gt, write_scene_gt_info,
+                                      write_targets)
+
+GENERATOR_VERSION = "1"
+DATASET_NAME = "synth"
+SPLIT = "test"
+# mm per raw depth unit in the depth PNGs (0.1 mm: up to 6.5 m fits 16 bits)
+DEPTH_SCALE = 0.1
+# A BOP19 target counts instances with at least this visible fraction (as the BOP toolkit does).
+TARGET_MIN_VISIB_FRACT = 0.1
+SEGMENTER_NAMES = tuple(sg.SEGMENTERS)
+_INFO_HEADER = "# bopbench synthetic dataset"
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Size of a generated dataset.
+
+    obj_ids: catalogue objects used; n_scenes x images_per_scene test images; each scene shows
+    ``objects_per_scene`` (min, max) distinct objects (all of them when None) plus
+    ``extra_instances`` (min, max) more instances of one or two of them (scene 1 always has some).
+    """
+
+    name: str
+    obj_ids: tuple
+    n_scenes: int
+    images_per_scene: int
+    objects_per_scene: tuple | None
+    extra_instances: tuple
+
+
+PRESETS: dict[str, Preset] = {
+    "tiny": Preset("tiny", (1, 2, 3), n_scenes=2, images_per_scene=3, objects_per_scene=None,
+                   extra_instances=(1, 2)),
+    "default": Preset("default", tuple(o.obj_id for o in sm.CATALOGUE), n_scenes=10, images_per_scene=5,
+                      objects_per_scene=(5, 7), extra_instances=(0, 3)),
+}
+
+
+def _scene_objects(rng: np.random.Generator, preset: Preset, scene_id: int) -> list[int]:
+    """The obj_id of every instance of a scene (an id repeated = several instances)."""
+    ids = list(preset.obj_ids)
+    if preset.objects_per_scene is not None:
+        k = int(rng.integers(preset.objects_per_scene[0], preset.objects_per_scene[1] + 1))
+        ids = sorted(int(x) for x in rng.choice(ids, size=min(k, len(ids)), replace=False))
+    lo, hi = preset.extra_instances
+    n_extra = int(rng.integers(max(lo, 2 if scene_id == 1 else 0), max(hi, 2) + 1))
+    if n_extra:
+        dup = [int(x) for x in rng.choice(ids, size=min(2, len(ids)), replace=False)]
+        if scene_id == 1:
+            dup = dup[:1]  # scene 1: several instances of one object
+        ids += [dup[j % len(dup)] for j in range(n_extra)]
+    return ids
+
+
+def _prepare_out(out_dir: Path) -> Path:
+    out = Path(out_dir) / DATASET_NAME
+    if out.exists():
+        info = out / "dataset_info.md"
+        if not (info.is_file() and info.read_text(encoding="utf-8").startswith(_INFO_HEADER)):
+            raise DataError(f"{out}: exists and is not a bopbench synthetic dataset (no dataset_info.md "
+                            f"starting with '{_INFO_HEADER}'); remove it or choose another out_dir")
+        shutil.rmtree(out)
+    out.mkdir(parents=True)
+    return out
+
+
+def _write_models(out: Path, preset: Preset) -> tuple[dict, dict]:
+    meshes, infos = {}, {}
+    for sub, step in (("models", sm.MODEL_STEP_MM), ("models_eval", sm.EVAL_STEP_MM)):
+        infos[sub] = {}
+        for oid in preset.obj_ids:
+            obj = sm.CATALOGUE_BY_ID[oid]
+            mesh = sm.build_mesh(obj, step)
+            save_ply(model_path(out / sub, oid), mesh)
+            infos[sub][oid] = sm.object_info(obj, mesh)
+            if sub == "models":
+                meshes[oid] = mesh
+        write_models_info(out / sub / "models_info.json", infos[sub])
+    return meshes, infos["models"]
+
+
+def _object_key(obj_id: int):
+    return ("bopbench-synth", GENERATOR_VERSION, "obj", int(obj_id), sm.MODEL_STEP_MM)
+
+
+def _table_key(variant: int):
+    return ("bopbench-synth", GENERATOR_VERSION, "table", int(variant))
+
+
+def generate(out_dir: Path, seed: int = 0, preset: str = "tiny") -> Path:
+    """Write the synthetic BOP dataset ``synth`` under ``out_dir`` and return ``out_dir/synth``.
+
+    Args:
+        out_dir: the BOP root to write into (created if missing). An existing ``out_dir/synth``
+            written by this generator is replaced; anything else there raises DataError.
+        seed: scene layout, camera, noise and segmenter seed (models do not depend on it).
+        preset: ``"tiny"`` (3 objects, 2 scenes x 3 images, seconds) or ``"default"``
+            (9 objects, 10 scenes x 5 images).
+    Returns:
+        The dataset path ``out_dir/synth``.
+    """
+    if preset not in PRESETS:
+        raise ConfigError(f"synth preset {preset!r} unknown; known presets: {', '.join(PRESETS)}")
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ConfigError(f"synth seed must be a non-negative integer, got {seed!r}")
+    seed = int(seed)
+    p = PRESETS[preset]
+    out = _prepare_out(out_dir)
+    meshes, infos = _write_models(out, p)
+    K = ss.intrinsics()
+    write_camera_json(out / "camera.json", K, ss.WIDTH, ss.HEIGHT, DEPTH_SCALE)
+
+    from bopbench.core.renderer import get_renderer
+
+    renderer = get_renderer(ss.WIDTH, ss.HEIGHT)
+    for oid, mesh in meshes.items():
+        ss.upload_mesh(renderer, _object_key(oid), mesh)
+
+    targets19: list[Target] = []
+    targets24: list[Target] = []
+    detections = {name: [] for name in SEGMENTER_NAMES}
+    n_inst = 0
+    for scene_id in range(1, p.n_scenes + 1):
+        rng = np.random.default_rng([seed, 1, scene_id])
+        obj_ids = _scene_objects(rng, p, scene_id)
+        placements = ss.layout_scene(rng, obj_ids, meshes, sm.CATALOGUE_BY_ID)
+        views = ss.sample_views(rng, p.images_per_scene, placements)
+        variant = int(rng.integers(ss.N_TABLE_VARIANTS))
+        if not renderer.has_mesh(_table_key(variant)):
+            ss.upload_mesh(renderer, _table_key(variant), ss.table_mesh(variant))
+        sdir = scene_dir(out / SPLIT, scene_id)
+        scene_gt, scene_info, scene_cam = {}, {}, {}
+        for im_id, view in enumerate(views):
+            img_rng = np.random.default_rng([seed, 2, scene_id, im_id])
+            rv = ss.render_view(renderer, placements, view, K, _object_key, _table_key(variant), img_rng)
+            write_rgb(image_path(sdir, "rgb", im_id), rv.rgb)
+            write_depth_png(image_path(sdir, "depth", im_id), rv.depth_mm, DEPTH_SCALE)
+            for inst, (m, mv) in enumerate(zip(rv.masks, rv.masks_visib)):
+                write_mask_png(mask_path(sdir, im_id, inst), m)
+                write_mask_png(mask_path(sdir, im_id, inst, visib=True), mv)
+            scene_gt[im_id] = rv.gt
+            scene_info[im_id] = rv.gt_info
+            scene_cam[im_id] = CameraParams(K=K, depth_scale=DEPTH_SCALE, R_w2c=view.R_w2c, t_w2c=view.t_w2c,
+                                            width=ss.WIDTH, height=ss.HEIGHT)
+            n_inst += len(rv.gt)
+            counts: dict[int, int] = {}
+            for g, info in zip(rv.gt, rv.gt_info):
+                if info.visib_fract >= TARGET_MIN_VISIB_FRACT:
+                    counts[g.obj_id] = counts.get(g.obj_id, 0) + 1
+            targets19 += [Target(scene_id, im_id, oid, c) for oid, c in sorted(counts.items())]
+            targets24.append(Target(scene_id, im_id))
+            truth = sg.ImageTruth(scene_id, im_id, tuple(g.obj_id for g in rv.gt), tuple(rv.masks_visib),
+                                  tuple(i.visib_fract for i in rv.gt_info), tuple(p.obj_ids))
+            for name in SEGMENTER_NAMES:
+                detections[name] += sg.simulate(name, truth, seed)
+        write_scene_gt(sdir / "scene_gt.json", scene_gt)
+        write_scene_gt_info(sdir / "scene_gt_info.json", scene_info)
+        write_scene_camera(sdir / "scene_camera.json", scene_cam)
+    write_targets(out / f"{SPLIT}_targets_bop19.json", targets19)
+    write_targets(out / f"{SPLIT}_targets_bop24.json", targets24)
+    for name, dets in detections.items():
+        write_detections(detections_path(out, name), dets)
+    _write_info(out, seed, p, infos, n_inst, len(targets24), {k: len(v) for k, v in detections.items()})
+    return out
+
+
+def detections_path(dataset_path: Path, segmenter: str) -> Path:
+    """``<dataset>/detections/<segmenter>/<segmenter>_synth-test.json``."""
+    return Path(dataset_path) / "detections" / segmenter / f"{segmenter}_{DATASET_NAME}-{SPLIT}.json"
+
+
+def _write_info(out: Path, seed: int, p: Preset, infos: dict, n_inst: int, n_images: int,
+                n_dets: dict) -> None:
+    lines = [
+        _INFO_HEADER, "",
+        f"- generator: bopbench.datasets.synth version {GENERATOR_VERSION}",
+        f"- seed: {seed}", f"- preset: {p.name}",
+        f"- split: {SPLIT}: {p.n_scenes} scenes x {p.images_per_scene} images = {n_images} images, "
+        f"{n_inst} annotated instances",
+        f"- camera: {ss.WIDTH}x{ss.HEIGHT}, fx={ss.FX} fy={ss.FY} cx={ss.CX} cy={ss.CY}, "
+        f"depth_scale={DEPTH_SCALE} mm/unit",
+        f"- depth noise: sigma = {ss.DEPTH_NOISE_COEF:g} * z^2 mm, holes at depth edges, on dark surfaces "
+        f"and speckles; range {ss.DEPTH_RANGE_MM[0]:g}-{ss.DEPTH_RANGE_MM[1]:g} mm",
+        "", "## Objects (mm)", "",
+        "| obj_id | name | kind | diameter | size | symmetries | description |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for oid in p.obj_ids:
+        o, i = sm.CATALOGUE_BY_ID[oid], infos[oid]
+        sym = f"{len(i.symmetries_discrete)} discrete" + (", continuous" if i.symmetries_continuous else "")
+        size = " x ".join(f"{s:.1f}" for s in i.size_xyz)
+        lines.append(f"| {oid} | {o.name} | {o.kind} | {i.diameter:.2f} | {size} | {sym} | {o.description} |")
+    lines += ["", "## Simulated segmenters (detections/<name>/<name>_synth-test.json)", ""]
+    docs = {n: (sg.SEGMENTERS[n].__doc__ or "").strip().splitlines()[0] for n in SEGMENTER_NAMES}
+    lines += [f"- `{n}`: {n_dets[n]} detections. {docs[n]}" for n in SEGMENTER_NAMES]
+    (out / "dataset_info.md").write_text("\n".join(lines) + "\n", encoding="utf-8")

@@ -1,0 +1,360 @@
+"""Scenes of the synthetic dataset: object layout on a table, camera poses, rendering, sensor noise.
+
+World frame: the table is the plane z = 0 (mm), z up. Objects rest on it in one of their
+stable poses (``SynthObject.rest_rotations``) with a random yaw, packed close together so that
+they occlude each other from oblique views. Cameras look down at the clutter from 30-70 deg of
+elevation and 500-900 mm away, in the OpenCV camera frame (x right, y down, z forward);
+``x_cam = R_w2c @ x_world + t_w2c``.
+
+The depth map is the rendered z-depth with a PrimeSense-like error model: axial noise growing
+with the square of the distance, missing depth in the projector's shadow next to depth edges,
+on dark surfaces and in small random speckles, and nothing beyond the sensor's range.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from bopbench.core.mesh import Mesh
+from bopbench.core.rle import mask_bbox
+from bopbench.datasets.synth_models import SynthObject, _grid_faces, _value_noise
+from bopbench.datasets.types import GTInfo, GTInstance
+
+# Image size and PrimeSense-like intrinsics (px).
+WIDTH, HEIGHT = 640, 480
+FX, FY, CX, CY = 572.4114, 573.5704, 325.2611, 242.0490
+# Camera placement ranges.
+ELEVATION_DEG = (30.0, 70.0)
+DISTANCE_MM = (500.0, 900.0)
+ROLL_DEG = 8.0
+# Axial depth noise: sigma(z) = DEPTH_NOISE_COEF * z^2 (mm, z in mm): 0.73 mm at 700 mm.
+DEPTH_NOISE_COEF = 1.5e-6
+# Sensor working range (mm); depth outside is missing (0).
+DEPTH_RANGE_MM = (350.0, 3500.0)
+# A depth jump larger than this (mm) between neighbouring pixels is a depth edge.
+EDGE_JUMP_MM = 12.0
+# Width (px) of the projector shadow left of a near-to-far depth edge, and its dropout rate.
+SHADOW_PX = 4
+SHADOW_DROP = 0.85
+# Luminance (0-255) below which the sensor often returns no depth, and that probability.
+DARK_LUMA = 28.0
+DARK_DROP = 0.7
+# Fraction of pixels lost to random speckle holes.
+SPECKLE_FRACTION = 0.002
+# Layout: occupancy raster (mm per cell) and free gap kept between object footprints (mm).
+LAYOUT_CELL_MM = 2.0
+LAYOUT_GAP_MM = 4.0
+LAYOUT_CANDIDATES, LAYOUT_ROUNDS = 48, 12
+LIFT_MM = 0.2  # objects float this much above the table, so the two never z-fight
+# Table mesh: fine cells near the centre, growing geometrically out to TABLE_HALF_MM.
+TABLE_FINE_HALF_MM, TABLE_FINE_STEP_MM, TABLE_GROWTH, TABLE_HALF_MM = 400.0, 4.0, 1.1, 2600.0
+N_TABLE_VARIANTS = 4
+
+
+def intrinsics() -> np.ndarray:
+    """(3, 3) float64 PrimeSense-like K of the synthetic camera (640 x 480)."""
+    return np.array([[FX, 0.0, CX], [0.0, FY, CY], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class Placement:
+    """One object instance in the world: ``x_world = R_m2w @ x_model + t_m2w`` (mm)."""
+
+    obj_id: int
+    R_m2w: np.ndarray  # (3, 3)
+    t_m2w: np.ndarray  # (3,) mm
+
+
+@dataclass(frozen=True)
+class View:
+    """One camera of a scene: ``x_cam = R_w2c @ x_world + t_w2c`` and its lighting."""
+
+    R_w2c: np.ndarray  # (3, 3)
+    t_w2c: np.ndarray  # (3,) mm
+    light_dir_cam: np.ndarray  # (3,) unit direction the light travels, camera frame
+    light_intensity: float
+    ambient: float
+    gain_rgb: np.ndarray  # (3,) white balance / exposure multipliers
+
+
+@dataclass(frozen=True)
+class RenderedView:
+    """Everything written for one image.
+
+    rgb (H, W, 3) uint8; depth_mm (H, W) float64 with sensor noise and holes (0 = missing);
+    masks: per instance (H, W) bool unoccluded silhouette; masks_visib: per instance visible
+    part; gt: GTInstance per instance (model -> camera); gt_info: GTInfo per instance.
+    """
+
+    rgb: np.ndarray
+    depth_mm: np.ndarray
+    masks: list
+    masks_visib: list
+    gt: list
+    gt_info: list
+
+
+def _rot_z(a: float) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Layout
+# ---------------------------------------------------------------------------------------------
+
+def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int, Mesh],
+                 catalogue: dict[int, SynthObject]) -> list[Placement]:
+    """Place instances of ``obj_ids`` (repeats = several instances) in resting poses on z = 0.
+
+    Instances are placed largest first, each at the first of random candidate positions
+    (Gaussian around the centre, widening with failures) where its footprint (the convex hull
+    of its vertices projected on the table, grown by LAYOUT_GAP_MM) touches no other footprint.
+    Returns placements in the order of ``obj_ids``.
+    """
+    half = 600.0
+    n = int(2 * half / LAYOUT_CELL_MM)
+    occ = np.zeros((n, n), np.uint8)
+    order = sorted(range(len(obj_ids)), key=lambda i: -float(np.ptp(meshes[obj_ids[i]].vertices, axis=0).max()))
+    placements: dict[int, Placement] = {}
+    for i in order:
+        obj = catalogue[obj_ids[i]]
+        v = np.asarray(meshes[obj.obj_id].vertices, dtype=np.float64)
+        w = np.asarray(obj.rest_weights, dtype=np.float64)
+        R_rest = obj.rest_rotations[int(rng.choice(len(w), p=w / w.sum()))]
+        R = _rot_z(rng.uniform(0, 2 * np.pi)) @ R_rest
+        vw = v @ R.T
+        hull = cv2.convexHull(np.round(vw[:, :2] / LAYOUT_CELL_MM).astype(np.int32))
+        g = int(np.ceil(LAYOUT_GAP_MM / LAYOUT_CELL_MM))
+        grown_occ = cv2.dilate(occ, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
+        best = None
+        spread = 60.0
+        for attempt in range(LAYOUT_ROUNDS):
+            # a round of candidates; keep the free one nearest the centre (tight clutter)
+            cands = rng.normal(0.0, spread if placements else 5.0, size=(LAYOUT_CANDIDATES, 2))
+            for c in cands[np.argsort(np.linalg.norm(cands, axis=1))]:
+                foot = np.zeros_like(occ)
+                off = np.round((c + half) / LAYOUT_CELL_MM).astype(np.int32)
+                cv2.fillConvexPoly(foot, hull + off, 1)
+                if not np.any(foot & grown_occ):
+                    best = (c, foot)
+                    break
+            if best is not None:
+                break
+            spread *= 1.3
+        if best is None:
+            raise RuntimeError("layout_scene: could not place all objects (too many for the table)")
+        p, foot = best
+        occ |= foot
+        t = np.array([p[0], p[1], -vw[:, 2].min() + LIFT_MM])
+        placements[i] = Placement(obj.obj_id, R, t)
+    return [placements[i] for i in range(len(obj_ids))]
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """World -> camera (R_w2c (3,3), t_w2c (3,) mm) of an OpenCV camera at ``eye`` looking at
+    ``target`` (world z up, image y pointing down the world's vertical), rolled by ``roll_rad``."""
+    f = target - eye
+    f = f / np.linalg.norm(f)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right)
+    down = np.cross(f, right)
+    R_c2w = np.stack([right, down, f], axis=1)
+    R_w2c = _rot_z(roll_rad) @ R_c2w.T  # roll about the optical axis
+    return R_w2c, -R_w2c @ eye
+
+
+def sample_views(rng: np.random.Generator, n: int, placements: list[Placement]) -> list[View]:
+    """``n`` cameras around the clutter: azimuths spread over the circle (jittered), elevation
+    in ELEVATION_DEG, distance in DISTANCE_MM, aimed near the objects' centroid, with varied
+    lighting (direction, intensity, ambient) and white balance."""
+    centre = np.mean([p.t_m2w for p in placements], axis=0)
+    centre[2] = 20.0
+    az0 = rng.uniform(0, 2 * np.pi)
+    views = []
+    for k in range(n):
+        az = az0 + 2 * np.pi * k / n + rng.uniform(-0.4, 0.4)
+        el = np.radians(rng.uniform(*ELEVATION_DEG))
+        d = rng.uniform(*DISTANCE_MM)
+        eye = centre + d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+        target = centre + np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), 0.0])
+        R, t = look_at(eye, target, np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG)))
+        light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0])  # from above-ish
+        views.append(View(R, t, light / np.linalg.norm(light), float(rng.uniform(0.6, 1.4)),
+                          float(rng.uniform(0.06, 0.15)), rng.uniform(0.9, 1.1, size=3)))
+    return views
+
+
+# ---------------------------------------------------------------------------------------------
+# Table
+# ---------------------------------------------------------------------------------------------
+
+def _table_coords() -> np.ndarray:
+    fine = np.arange(-TABLE_FINE_HALF_MM, TABLE_FINE_HALF_MM + 1e-9, TABLE_FINE_STEP_MM)
+    out, x, s = [], TABLE_FINE_HALF_MM, TABLE_FINE_STEP_MM
+    while x < TABLE_HALF_MM:
+        s *= TABLE_GROWTH
+        x += s
+        out.append(x)
+    out = np.asarray(out)
+    return np.concatenate([-out[::-1], fine, out])
+
+
+def table_mesh(variant: int) -> Mesh:
+    """The textured table, a (2 * TABLE_HALF_MM)^2 mm grid on z = 0 (normal +z), finely
+    tessellated near the origin; ``variant`` (0..N_TABLE_VARIANTS-1) picks one of a few
+    wood / fabric / stone looks."""
+    c = _table_coords()
+    X, Y = np.meshgrid(c, c, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    F = _grid_faces(len(c), len(c))
+    rng = np.random.default_rng(9000 + variant)
+    base = rng.uniform(120, 220, size=3)
+    tint = rng.uniform(0.6, 1.0, size=3)
+    n1 = _value_noise(V * np.array([1.0, 0.15, 1.0]), 9.0, 9100 + variant)  # grain
+    n2 = _value_noise(V, 40.0, 9200 + variant)
+    n3 = _value_noise(V, 4.0, 9300 + variant)
+    shade = 0.6 + 0.25 * n1 + 0.25 * n2 + 0.15 * n3
+    checker = ((np.floor(V[:, 0] / 60) + np.floor(V[:, 1] / 60)) % 2) if variant % 2 else np.zeros(len(V))
+    rgb = base[None, :] * tint[None, :] * (shade - 0.12 * checker)[:, None]
+    normals = np.tile(np.array([0.0, 0.0, 1.0], np.float32), (len(V), 1))
+    return Mesh(V.astype(np.float32), F.astype(np.int32), np.clip(rgb, 0, 255).astype(np.uint8), normals)
+
+
+# ---------------------------------------------------------------------------------------------
+# Sensor models
+# ---------------------------------------------------------------------------------------------
+
+def noisy_depth(depth_mm: np.ndarray, rgb: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Apply the PrimeSense-like error model to a rendered depth map.
+
+    Args:
+        depth_mm: (H, W) float rendered z-depth, mm, 0 = nothing rendered.
+        rgb: (H, W, 3) uint8 rendered colour (dark surfaces lose depth).
+        rng: the random generator of this image.
+    Returns:
+        (H, W) float64 depth, mm, 0 = missing.
+    """
+    z = np.asarray(depth_mm, dtype=np.float64)
+    valid = (z >= DEPTH_RANGE_MM[0]) & (z <= DEPTH_RANGE_MM[1])
+    out = z + rng.standard_normal(z.shape) * DEPTH_NOISE_COEF * z * z
+    # projector shadow: pixels just right of a near->far edge (seen from the left) get no depth
+    zf = np.where(z > 0, z, 1e9)
+    shadow = np.zeros(z.shape, bool)
+    for s in range(1, SHADOW_PX + 1):
+        jump = zf[:, s:] - zf[:, :-s] > EDGE_JUMP_MM
+        shadow[:, s:] |= jump
+    edge = np.zeros(z.shape, bool)
+    dz_x = np.abs(np.diff(zf, axis=1)) > EDGE_JUMP_MM
+    dz_y = np.abs(np.diff(zf, axis=0)) > EDGE_JUMP_MM
+    edge[:, 1:] |= dz_x
+    edge[:, :-1] |= dz_x
+    edge[1:, :] |= dz_y
+    edge[:-1, :] |= dz_y
+    u = rng.random(z.shape)
+    luma = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    holes = (shadow & (u < SHADOW_DROP)) | (edge & (u < 0.5)) | ((luma < DARK_LUMA) & (u < DARK_DROP))
+    speckle = rng.random(z.shape) < SPECKLE_FRACTION
+    speckle = cv2.dilate(speckle.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    out[~valid | holes | speckle] = 0.0
+    return out
+
+
+def noisy_rgb(color: np.ndarray, view: View, rng: np.random.Generator) -> np.ndarray:
+    """Camera effects on a rendered (H, W, 3) uint8 image: white balance / exposure gain,
+    slight vignetting, a mild blur and Gaussian read noise (sigma 2 levels)."""
+    h, w = color.shape[:2]
+    img = cv2.GaussianBlur(color, (3, 3), 0.6).astype(np.float64)
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - w / 2) ** 2 + (yy - h / 2) ** 2) / (w / 2) ** 2
+    img = img * view.gain_rgb[None, None, :] * (1.0 - 0.12 * r2)[:, :, None]
+    img += rng.normal(0.0, 2.0, size=img.shape)
+    return np.clip(np.rint(img), 0, 255).astype(np.uint8)
+
+
+def upload_mesh(renderer, key, mesh: Mesh) -> None:
+    """Upload ``mesh`` to ``renderer`` under ``key`` so that its vertex colours are rendered.
+
+    ``Renderer.add_mesh`` passes a material to pyrender, which then drops the per-vertex
+    colours (every model renders uniform grey). Until core handles that, the synthetic
+    generator builds the pyrender primitive itself, with the colours linearised (pyrender
+    multiplies them into the linear-light colour before its 1/2.2 gamma) and the same opaque,
+    rough material, and registers it in the renderer's mesh cache. No-op if ``key`` is present.
+    """
+    if renderer.has_mesh(key):
+        return
+    import pyrender
+
+    cache = getattr(renderer, "_meshes", None)
+    if mesh.vertex_colors is None or not isinstance(cache, dict):
+        renderer.add_mesh(key, mesh)
+        return
+    rgba = np.ones((mesh.n_vertices, 4), np.float32)
+    rgba[:, :3] = (np.asarray(mesh.vertex_colors, np.float32) / 255.0) ** 2.2
+    normals = mesh.normals
+    if normals is None:
+        from bopbench.core.mesh import vertex_normals
+
+        normals = vertex_normals(mesh)
+    material = pyrender.MetallicRoughnessMaterial(metallicFactor=0.0, roughnessFactor=0.9,
+                                                  baseColorFactor=np.ones(4), alphaMode="OPAQUE")
+    prim = pyrender.Primitive(positions=np.asarray(mesh.vertices, np.float32),
+                              normals=np.asarray(normals, np.float32), color_0=rgba,
+                              indices=np.asarray(mesh.faces, np.int32).reshape(-1, 3),
+                              material=material, mode=pyrender.constants.GLTF.TRIANGLES)
+    cache[key] = pyrender.Mesh(primitives=[prim])
+
+
+# ---------------------------------------------------------------------------------------------
+# Rendering one view
+# ---------------------------------------------------------------------------------------------
+
+def _bbox_or_none(mask: np.ndarray) -> list[int]:
+    """BOP bbox [x, y, w, h] of a mask, [-1, -1, -1, -1] when empty (as the BOP toolkit writes)."""
+    return mask_bbox(mask) if mask.any() else [-1, -1, -1, -1]
+
+
+def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray,
+                object_key, table_key, rng: np.random.Generator) -> RenderedView:
+    """Render one image of a scene and derive its ground truth.
+
+    Args:
+        renderer: a ``bopbench.core.renderer.Renderer`` of size (WIDTH, HEIGHT) holding the meshes.
+        placements: the scene's instances (world frame).
+        view: the camera and lighting.
+        K: (3, 3) intrinsics.
+        object_key: ``obj_id -> renderer key``; table_key: the table's renderer key.
+        rng: the random generator of this image (sensor noise).
+    Returns:
+        The RenderedView; GT poses ``R = R_w2c @ R_m2w``, ``t = R_w2c @ t_m2w + t_w2c`` (mm).
+    """
+    gts = []
+    objects = []
+    for i, p in enumerate(placements):
+        R = view.R_w2c @ p.R_m2w
+        t = view.R_w2c @ p.t_m2w + view.t_w2c
+        gts.append(GTInstance(obj_id=p.obj_id, R=R, t=t, inst_idx=i))
+        objects.append((object_key(p.obj_id), R, t))
+    light = dict(light_intensity=view.light_intensity, ambient=view.ambient, light_dir_cam=view.light_dir_cam)
+    # colour + depth with the table; silhouettes and the visible-label map of the objects alone
+    # (the table lies below every object, so it never hides one from a camera above it)
+    res = renderer.render(objects + [(table_key, view.R_w2c, view.t_w2c)], K, color=True, depth=True,
+                          masks=False, bg_color=(0, 0, 0), **light)
+    sil = renderer.render(objects, K, color=False, depth=False, masks=True)
+    n = len(placements)
+    masks = [np.asarray(m, bool) for m in sil.masks]
+    label = np.asarray(sil.visib_label)
+    masks_visib = [label == i for i in range(n)]
+    rgb = noisy_rgb(res.color, view, rng)
+    depth = noisy_depth(res.depth, res.color, rng)
+    infos = []
+    for m, mv in zip(masks, masks_visib):
+        px_all = int(m.sum())
+        px_visib = int(mv.sum())
+        infos.append(GTInfo(bbox_obj=tuple(_bbox_or_none(m)), bbox_visib=tuple(_bbox_or_none(mv)),
+                            px_count_all=px_all, px_count_valid=int((mv & (depth > 0)).sum()),
+                            px_count_visib=px_visib,
+                            visib_fract=float(px_visib / px_all) if px_all else 0.0))
+    return RenderedView(rgb, depth, masks, masks_visib, gts, infos)

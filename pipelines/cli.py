@@ -1,0 +1,333 @@
+"""The ``bopbench`` command line.
+
+Sub-commands::
+
+    bopbench synth --out DIR [--seed S] [--preset tiny|default]
+    bopbench info DIR
+    bopbench run --dataset NAME [--bop-root DIR] (--segmentation a,b | --ensembles "a;b;a,b")
+                 [--config PRESET] [--set key=value ...] [--task localization|detection]
+                 [--workers N | --scheduler tcp://HOST:PORT] [--limit-images N] [--out DIR]
+                 [--cache DIR] [--allow-failures] [--detections name=path ...]
+    bopbench eval --dataset-root ROOT --dataset NAME --results FILE.csv [--metrics vsd,mssd,mspd]
+                  [--task ...] [--workers N] [--json]
+    bopbench bench [--dataset synth|NAME] [--bop-root DIR] [--synth-root DIR] [--segmentation a,b]
+    bopbench cache info|clear [--cache DIR]
+    bopbench report --experiment E --tracking-uri URI --out DIR
+    bopbench presets
+
+Exit status: 0 on success; 1 when images failed (unless ``--allow-failures``) or a tracked
+step failed; 2 on a usage/config/data error (the message names the file, key and fix).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from bopbench.core.errors import BopbenchError, ConfigError, DataError
+
+# Segmenters compared by `bopbench bench` on the synthetic dataset: each alone and their union.
+BENCH_SYNTH_SEGMENTERS = ("tight", "bloated")
+# Config used by `bopbench bench` on the synthetic dataset (fits a few minutes on 2 cores).
+BENCH_SYNTH_PRESET = "freezev2-fast"
+
+
+def _detections_arg(items: list[str] | None) -> dict[str, Path]:
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise ConfigError(f"--detections {it!r}: expected name=path, e.g. cnos=/data/cnos_tless-test.json")
+        name, path = it.split("=", 1)
+        out[name.strip()] = Path(path.strip())
+    return out
+
+
+def _add_run_options(p: argparse.ArgumentParser, bench: bool = False) -> None:
+    p.add_argument("--bop-root", type=Path, default=Path(os.environ.get("BOP_ROOT", "./data/bop")),
+                   help="BOP_ROOT: the dataset is BOP_ROOT/NAME (default: $BOP_ROOT or ./data/bop)")
+    p.add_argument("--segmentation", help="one ensemble: segmenters joined by ',' (e.g. cnos,sam6d)")
+    p.add_argument("--ensembles", help="several ensembles to compare, ';'-separated (e.g. 'a;b;a,b')")
+    p.add_argument("--config", default=None,
+                   help="preset name (see `bopbench presets`) or a TOML file (default: freezev2)")
+    p.add_argument("--set", dest="overrides", action="extend", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="override config fields, e.g. --set matching.k=1 query.n_points=800")
+    p.add_argument("--task", choices=("localization", "detection"), default=None,
+                   help="BOP19 6D localization (AR) or BOP24 6D detection (AP); default: the preset's")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, default=None, help="run on a local Dask cluster of N worker processes")
+    g.add_argument("--scheduler", default=None, help="run on an existing Dask cluster, e.g. tcp://host:8786")
+    p.add_argument("--threads", type=int, default=None, help="threads of the default threaded scheduler")
+    p.add_argument("--limit-images", type=int, default=None, help="only the first N target images")
+    p.add_argument("--out", type=Path, default=Path("out"), help="output folder (CSVs, evaluation, mlflow.db)")
+    p.add_argument("--cache", type=Path, default=Path(".bopbench-cache"), help="cache folder")
+    p.add_argument("--allow-failures", action="store_true", help="exit 0 even if some images failed")
+    p.add_argument("--detections", action="extend", nargs="+", default=[], metavar="NAME=PATH",
+                   help="explicit detection file of a segmenter")
+    p.add_argument("--metrics", default="vsd,mssd,mspd", help="metrics to evaluate (default vsd,mssd,mspd)")
+    p.add_argument("--no-eval", action="store_true", help="write the CSVs only, do not evaluate")
+    p.add_argument("--no-track", action="store_true", help="do not log to MLflow")
+    p.add_argument("--experiment", default="bopbench", help="MLflow experiment name")
+    p.add_argument("--tracking-uri", default=None,
+                   help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI or sqlite:///OUT/mlflow.db)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="bopbench", description="BOP 6D pose benchmarking harness (FreeZeV2 as "
+                                 "cacheable Dask stages, BOP metrics, MLflow tracking).")
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser("synth", help="write the synthetic BOP dataset", description="Write DIR/synth, a BOP "
+                       "dataset with simulated segmenters' detections.")
+    p.add_argument("--out", type=Path, required=True, help="output folder (the dataset is OUT/synth)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--preset", choices=("tiny", "default"), default="default")
+
+    p = sub.add_parser("info", help="summarise a BOP dataset", description="Summarise a BOP dataset folder.")
+    p.add_argument("dir", type=Path, help="a dataset folder, e.g. data/synth-default/synth")
+    p.add_argument("--split", default=None)
+
+    p = sub.add_parser("run", help="run FreeZeV2 on a dataset with one or more segmentation ensembles",
+                       description="Run the cached DAG, write BOP CSVs, evaluate, track in MLflow.")
+    p.add_argument("--dataset", required=True, help="dataset name (folder under --bop-root)")
+    _add_run_options(p)
+
+    p = sub.add_parser("eval", help="evaluate a BOP results CSV",
+                       description="Score a results CSV with the BOP metrics (BOP19 AR or BOP24 AP).")
+    p.add_argument("--dataset-root", type=Path, required=True, help="BOP_ROOT")
+    p.add_argument("--dataset", required=True)
+    p.add_argument("--results", type=Path, required=True, help="results CSV")
+    p.add_argument("--metrics", default="vsd,mssd,mspd")
+    p.add_argument("--task", choices=("localization", "detection"), default="localization")
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+
+    p = sub.add_parser("bench", help="what `make bench` runs: the ensemble comparison table",
+                       description="On the synthetic dataset (generated if absent): each simulated segmenter "
+                       "alone and their union. With --dataset NAME: on BOP_ROOT/NAME.")
+    p.add_argument("--dataset", default="synth")
+    p.add_argument("--synth-root", type=Path, default=Path("./data/synth-default"),
+                   help="where the synthetic dataset lives (SYNTH_ROOT/synth)")
+    p.add_argument("--synth-preset", choices=("tiny", "default"), default="default")
+    _add_run_options(p, bench=True)
+
+    p = sub.add_parser("cache", help="inspect or clear the cache", description="Inspect or clear the node cache.")
+    p.add_argument("action", choices=("info", "clear"))
+    p.add_argument("--cache", type=Path, default=Path(".bopbench-cache"))
+    p.add_argument("--stage", default=None, help="clear only this stage's entries")
+
+    p = sub.add_parser("report", help="build the dashboard from tracked runs",
+                       description="Build the HTML/PNG report from the tracked MLflow runs.")
+    p.add_argument("--experiment", default="bopbench")
+    p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///out/mlflow.db")
+    p.add_argument("--out", type=Path, default=Path("out/report"))
+    p.add_argument("--runs", default=None, help="parent run id or MLflow filter string")
+    p.add_argument("--dataset-root", type=Path, default=None, help="BOP_ROOT for the overlays")
+
+    sub.add_parser("presets", help="list the shipped config presets", description="List the config presets.")
+    return ap
+
+
+# -- commands ------------------------------------------------------------------------------------
+
+def cmd_synth(a) -> int:
+    from bopbench.datasets.synth import generate
+
+    path = generate(a.out, seed=a.seed, preset=a.preset)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_info(a) -> int:
+    from bopbench.datasets.bop import BopDataset
+    from bopbench.datasets.info import dataset_summary, format_summary
+
+    d = Path(a.dir)
+    if not d.is_dir():
+        raise DataError(f"{d}: not a folder (give a dataset folder, e.g. data/synth-default/synth)")
+    ds = BopDataset.open(d.resolve().parent, d.resolve().name, a.split)
+    print(format_summary(dataset_summary(ds)))
+    return 0
+
+
+def _options(a, dataset: str, bop_root: Path, ensembles):
+    from bopbench.pipelines.config import DEFAULT_PRESET, build_config
+    from bopbench.pipelines.run import RunOptions
+
+    cfg = build_config(a.config or DEFAULT_PRESET, a.overrides, a.task)
+    metrics = tuple(m.strip().lower() for m in a.metrics.split(",") if m.strip())
+    unknown = [m for m in metrics if m not in ("vsd", "mssd", "mspd")]
+    if unknown:
+        raise ConfigError(f"--metrics: unknown {', '.join(unknown)}; valid: vsd, mssd, mspd")
+    return RunOptions(dataset=dataset, bop_root=bop_root, ensembles=ensembles, cfg=cfg, out_dir=a.out,
+                      cache_dir=a.cache, config_label=cfg.name, detections=_detections_arg(a.detections),
+                      limit_images=a.limit_images, metrics=metrics, evaluate=not a.no_eval, track=not a.no_track,
+                      tracking_uri=a.tracking_uri, experiment=a.experiment, workers=a.workers,
+                      scheduler=a.scheduler, threads=a.threads, progress=not a.no_progress)
+
+
+def _execute(opts, allow_failures: bool) -> int:
+    from bopbench.pipelines.run import failure_summary, results_table, run_benchmark
+
+    run = run_benchmark(opts)
+    print()
+    print(results_table(run))
+    for r in run.results:
+        print(f"  {r.label}: {r.csv_path}")
+        for e in r.errors:
+            print(f"  {r.label}: {e}", file=sys.stderr)
+    summary = failure_summary(run)
+    if summary:
+        print("\nfailures:\n" + summary, file=sys.stderr)
+    if run.tracking_error:
+        print(f"\ntracking failed (CSVs and evaluation are on disk): {run.tracking_error}", file=sys.stderr)
+    elif opts.track:
+        from bopbench.pipelines.tracking import default_tracking_uri
+
+        print(f"\ntracked: parent run {run.parent_run_id} in {opts.tracking_uri or default_tracking_uri(opts.out_dir)}")
+    if run.n_failed and not allow_failures:
+        print(f"{run.n_failed} image(s) failed; exit 1 (use --allow-failures to accept)", file=sys.stderr)
+        return 1
+    if any(r.errors for r in run.results) or run.tracking_error:
+        return 1
+    return 0
+
+
+def cmd_run(a) -> int:
+    from bopbench.pipelines.run import parse_ensembles
+
+    ens = parse_ensembles(a.segmentation, a.ensembles)
+    return _execute(_options(a, a.dataset, a.bop_root, ens), a.allow_failures)
+
+
+def cmd_bench(a) -> int:
+    from bopbench.pipelines.config import list_presets
+    from bopbench.pipelines.run import parse_ensembles
+
+    if a.dataset == "synth":
+        root = a.synth_root
+        if not (root / "synth" / "test_targets_bop19.json").exists():
+            from bopbench.datasets.synth import generate
+
+            print(f"generating the synthetic dataset ({a.synth_preset} preset) in {root / 'synth'} ...", flush=True)
+            generate(root, seed=0, preset=a.synth_preset)
+        if a.segmentation or a.ensembles:
+            ens = parse_ensembles(a.segmentation, a.ensembles)
+        else:
+            ens = [(s,) for s in BENCH_SYNTH_SEGMENTERS] + [tuple(BENCH_SYNTH_SEGMENTERS)]
+        if a.config is None and BENCH_SYNTH_PRESET in list_presets():
+            a.config = BENCH_SYNTH_PRESET
+    else:
+        root = a.bop_root
+        if not (root / a.dataset).is_dir():
+            raise DataError(
+                f"dataset {a.dataset!r} not found: looked in {(root / a.dataset).resolve()}. Download it from the "
+                f"BOP datasets page (https://bop.felk.cvut.cz/datasets/: base archive, models, test images) and "
+                f"unpack it into {root.resolve()}/{a.dataset}/; put the default detections (same page, "
+                f"'default detections') as {root}/detections/<segmenter>/<segmenter>_{a.dataset}-test*.json; "
+                f"or set BOP_ROOT=... (make bench BOP_ROOT=/data/bop DATASET={a.dataset} SEGMENTATION=cnos,sam6d)")
+        if not (a.segmentation or a.ensembles):
+            raise ConfigError(f"bench --dataset {a.dataset}: give the segmenters, e.g. --segmentation cnos,sam6d "
+                              "(make bench SEGMENTATION=cnos,sam6d)")
+        base = parse_ensembles(a.segmentation, a.ensembles)
+        ens = base
+        if a.segmentation and len(base) == 1 and len(base[0]) > 1:
+            ens = [(s,) for s in base[0]] + base  # each alone and their union
+    opts = _options(a, a.dataset, root, ens)
+    return _execute(opts, a.allow_failures)
+
+
+def cmd_eval(a) -> int:
+    from bopbench.datasets.bop import BopDataset
+    from bopbench.datasets.results import read_results_csv
+
+    metrics = tuple(m.strip().lower() for m in a.metrics.split(",") if m.strip())
+    ds = BopDataset.open(a.dataset_root, a.dataset)
+    est = read_results_csv(a.results, obj_ids=ds.obj_ids) if "obj_ids" in read_results_csv.__code__.co_varnames \
+        else read_results_csv(a.results)
+    from bopbench import evaluation as ev
+
+    if hasattr(ev, "evaluate"):
+        res = ev.evaluate(ds, est, metrics=metrics, task=a.task, workers=a.workers, progress=not a.json)
+    elif a.task == "localization":
+        from bopbench.evaluation.bop19 import evaluate_bop19
+
+        res = evaluate_bop19(ds, est, metrics=metrics, workers=a.workers, progress=not a.json)
+    else:
+        from bopbench.evaluation.bop24 import evaluate_bop24
+
+        res = evaluate_bop24(ds, est, metrics=metrics, workers=a.workers, progress=not a.json)
+    from bopbench.pipelines.run import _json_safe
+
+    if a.json:
+        print(json.dumps(_json_safe(res)))
+    elif hasattr(ev, "format_table"):
+        print(ev.format_table(res))
+    else:
+        for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AP", "AP_MSSD", "AP_MSPD", "mean_time"):
+            if k in res:
+                print(f"{k:>10}: {res[k]}")
+    return 0
+
+
+def cmd_cache(a) -> int:
+    from bopbench.pipelines.cache import Cache
+
+    c = Cache(a.cache)
+    if a.action == "clear":
+        n = c.clear(a.stage)
+        print(f"removed {n} entries from {c.root}")
+        return 0
+    info = c.info()
+    if not info:
+        print(f"{c.root}: empty")
+        return 0
+    total_n = total_b = 0
+    print(f"{'stage':<18} {'entries':>8} {'MB':>10}")
+    for stage, d in info.items():
+        print(f"{stage:<18} {d['entries']:8d} {d['bytes'] / 1e6:10.2f}")
+        total_n += d["entries"]
+        total_b += d["bytes"]
+    print(f"{'total':<18} {total_n:8d} {total_b / 1e6:10.2f}   ({c.root.resolve()})")
+    return 0
+
+
+def cmd_report(a) -> int:
+    from bopbench.reports.build import build_report
+
+    uri = a.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path('out/mlflow.db').resolve()}"
+    path = build_report(uri, a.experiment, a.runs, out_dir=a.out, dataset_root=a.dataset_root)
+    print(f"wrote {path}")
+    return 0
+
+
+def cmd_presets(a) -> int:
+    from bopbench.pipelines.config import PRESET_DIR, list_presets
+
+    for name in list_presets():
+        first = (PRESET_DIR / f"{name}.toml").read_text().splitlines()[0]
+        print(f"{name:<28} {first.lstrip('# ') if first.startswith('#') else ''}")
+    return 0
+
+
+COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval, "bench": cmd_bench,
+            "cache": cmd_cache, "report": cmd_report, "presets": cmd_presets}
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``bopbench`` console command; returns the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return COMMANDS[args.command](args)
+    except BopbenchError as exc:
+        print(f"bopbench {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"bopbench {args.command}: interrupted; computed nodes are cached, rerun to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

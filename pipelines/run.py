@@ -1,0 +1,427 @@
+"""One invocation of the harness: dataset × ensembles × one config → CSVs, evaluation, tracking.
+
+:func:`run_benchmark` is what ``bopbench run`` and ``bopbench bench`` call:
+
+1. resolve the detection file of every segmenter of every ensemble;
+2. ingestion graph (a node per segmenter) → per image and ensemble, the union of the
+   candidates is stored as a content-addressed ``candidates-<digest>`` entry;
+3. query-caching graph (a node per object that has candidates);
+4. online graph (per image: target features → matching → refinement → NMS) for all
+   ensembles at once (nodes with the same key are shared);
+5. per ensemble: the BOP results CSV (``time`` = segmentation + pose seconds of the image)
+   is written first, then the evaluation, then the MLflow child run (a tracking failure
+   is reported and loses nothing).
+
+Outputs per ensemble go to ``out/<dataset>/<config>/<ensemble>/``:
+``<method>_<dataset>-test.csv``, ``evaluation.json``, ``config.json``, ``failures.json``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.pipelines import dag
+from bopbench.pipelines.cache import Cache, node_key
+from bopbench.pipelines.config import config_to_dict
+from bopbench.pipelines.nodes import ONLINE_STAGES, STAGE_VERSIONS, NodeContext, StageSet
+from bopbench.pipelines.scheduling import Executor
+from bopbench.stages.config import MethodConfig
+
+STAGE_METRICS = ("ingestion", "target_features", "matching", "refinement", "nms")
+
+
+@dataclasses.dataclass
+class RunOptions:
+    """Everything one invocation needs (see ``bopbench run --help``)."""
+
+    dataset: str
+    bop_root: Path
+    ensembles: list[tuple[str, ...]]
+    cfg: MethodConfig
+    out_dir: Path = Path("out")
+    cache_dir: Path = Path(".bopbench-cache")
+    config_label: str | None = None
+    detections: dict[str, Path] = dataclasses.field(default_factory=dict)
+    limit_images: int | None = None
+    split: str | None = None
+    metrics: tuple[str, ...] = ("vsd", "mssd", "mspd")
+    evaluate: bool = True
+    track: bool = True
+    tracking_uri: str | None = None
+    experiment: str = "bopbench"
+    workers: int | None = None
+    scheduler: str | None = None
+    threads: int | None = None
+    progress: bool = True
+    stages: StageSet = dataclasses.field(default_factory=StageSet)
+    run_name: str | None = None
+
+
+@dataclasses.dataclass
+class EnsembleResult:
+    """The outcome of one ensemble (one child run)."""
+
+    ensemble: tuple[str, ...]
+    label: str
+    out_dir: Path
+    csv_path: Path
+    n_images: int
+    n_estimates: int
+    failed: dict[tuple[int, int], str]
+    skipped_candidates: int
+    evaluation: dict | None
+    metrics: dict[str, float]
+    image_times: dict[tuple[int, int], float]
+    run_id: str | None = None
+    errors: list[str] = dataclasses.field(default_factory=list)
+
+
+@dataclasses.dataclass
+class RunResult:
+    """The outcome of one invocation."""
+
+    results: list[EnsembleResult]
+    metas: dict[str, dict]  # every node's metadata, by key
+    wall_seconds: dict[str, float]  # per phase: ingestion, query_caching, online
+    parent_run_id: str | None = None
+    tracking_error: str | None = None
+
+    @property
+    def ran(self) -> dict[str, list[str]]:
+        """Stage → keys of the nodes that actually computed in this invocation."""
+        out: dict[str, list[str]] = {}
+        for k, m in self.metas.items():
+            if m.get("ran") and m.get("ok"):
+                out.setdefault(m["stage"], []).append(k)
+        return out
+
+    @property
+    def n_failed(self) -> int:
+        return sum(len(r.failed) for r in self.results)
+
+
+def ensemble_label(ensemble: tuple[str, ...]) -> str:
+    return "+".join(ensemble)
+
+
+def parse_ensembles(segmentation: str | None, ensembles: str | None) -> list[tuple[str, ...]]:
+    """``--segmentation a,b`` → ``[("a","b")]``; ``--ensembles "a;b;a,b"`` → three ensembles."""
+    if segmentation and ensembles:
+        raise ConfigError("--segmentation and --ensembles: give one or the other")
+    text = ensembles if ensembles else segmentation
+    if not text:
+        raise ConfigError("no segmentation given: use --segmentation a,b or --ensembles 'a;b;a,b'")
+    out = []
+    for part in text.split(";"):
+        names = tuple(n.strip() for n in part.split(",") if n.strip())
+        if not names:
+            raise ConfigError(f"--ensembles {text!r}: empty ensemble")
+        if len(set(names)) != len(names):
+            raise ConfigError(f"ensemble {part!r}: a segmenter is listed twice")
+        if names not in out:
+            out.append(names)
+    return out
+
+
+def find_detections(ds, segmenter: str, explicit: dict[str, Path]) -> Path:
+    """The default-detections file of ``segmenter`` for ``ds`` (explicit paths win)."""
+    if segmenter in explicit:
+        p = Path(explicit[segmenter])
+        if not p.is_file():
+            raise DataError(f"--detections {segmenter}={p}: file not found")
+        return p
+    try:
+        return ds.default_detections(segmenter)
+    except DataError as first:
+        dirs = [ds.path / "detections" / segmenter, ds.root / "detections" / segmenter, ds.root / "detections"]
+        for d in dirs:
+            if d.is_dir():
+                hits = sorted(p for p in d.glob(f"*{ds.name}*.json") if p.is_file())
+                if d.name == "detections":
+                    hits = [p for p in hits if p.name.startswith(segmenter)]
+                if hits:
+                    return hits[0]
+        raise DataError(f"{first} — put the BOP default detections there (https://bop.felk.cvut.cz/datasets/, "
+                        f"'default detections'), or pass --detections {segmenter}=PATH") from None
+
+
+def _union_candidates(per_seg: list, task: str):
+    """Union of one image's per-segmenter ImageCandidates (no merging), as candidate_masks orders it."""
+    first = per_seg[0]
+    cands = [c for ic in per_seg for c in ic.candidates]
+    segs = sorted({c.segmenter for c in cands})
+    cands.sort(key=lambda c: (c.obj_id, segs.index(c.segmenter)))  # stable: keeps score order
+    if task == "localization":
+        obj_ids, inst = first.obj_ids, first.inst_counts
+    else:
+        obj_ids = np.array(sorted({int(o) for ic in per_seg for o in ic.obj_ids}), np.int64)
+        inst = -np.ones(len(obj_ids), np.int64)
+    by_seg = tuple(sorted(p for ic in per_seg for p in ic.seg_time_by_segmenter))
+    known = [v for _, v in by_seg if v >= 0]
+    return dataclasses.replace(first, candidates=tuple(cands), obj_ids=obj_ids, inst_counts=inst,
+                               seg_time=float(sum(known)) if known else -1.0, seg_time_by_segmenter=by_seg)
+
+
+def _selected_images(all_images: list[tuple[int, int]], limit: int | None) -> list[tuple[int, int]]:
+    images = sorted(all_images)
+    if limit is not None:
+        if limit < 1:
+            raise ConfigError(f"--limit-images: expected >= 1, got {limit}")
+        images = images[:limit]
+    return images
+
+
+def _evaluate(ds, estimates, opts: RunOptions, images: list[tuple[int, int]], all_images: int) -> dict:
+    import inspect
+
+    from bopbench import evaluation as ev
+
+    fn = getattr(ev, "evaluate", None)
+    kwargs: dict = {"metrics": tuple(opts.metrics), "progress": False}
+    if fn is None:
+        if opts.cfg.task == "localization":
+            from bopbench.evaluation.bop19 import evaluate_bop19 as fn
+        else:
+            from bopbench.evaluation.bop24 import evaluate_bop24 as fn
+    else:
+        kwargs["task"] = opts.cfg.task
+    params = inspect.signature(fn).parameters
+    if len(images) < all_images:
+        if "images" in params:
+            kwargs["images"] = images
+        elif "targets" in params:
+            keep = set(images)
+            t = ds.targets_bop19() if opts.cfg.task == "localization" else ds.targets_bop24()
+            kwargs["targets"] = [x for x in t if (x.scene_id, x.im_id) in keep]
+    if "workers" in params:
+        kwargs["workers"] = 1
+    kwargs = {k: v for k, v in kwargs.items() if k in params or any(p.kind == p.VAR_KEYWORD for p in params.values())}
+    return fn(ds, estimates, **kwargs)
+
+
+def _json_safe(obj):
+    if isinstance(obj, dict):
+        return {str(k): _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating,)):
+        return float(obj)
+    return obj
+
+
+def run_benchmark(opts: RunOptions) -> RunResult:
+    """Run every ensemble of ``opts`` on one dataset with one config (see the module doc)."""
+    from bopbench.datasets.bop import BopDataset
+
+    cfg = opts.cfg
+    label_cfg = opts.config_label or cfg.name
+    ds = BopDataset.open(Path(opts.bop_root), opts.dataset, opts.split)
+    cache = Cache(opts.cache_dir)
+    ctx = NodeContext(str(Path(opts.bop_root).resolve()), ds.name, ds.split, str(Path(opts.cache_dir).resolve()),
+                      cfg, opts.stages)
+    segmenters = sorted({s for e in opts.ensembles for s in e})
+    det_paths = {s: find_detections(ds, s, opts.detections) for s in segmenters}
+    metas: dict[str, dict] = {}
+    wall: dict[str, float] = {}
+
+    with Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
+                  progress=opts.progress) as ex:
+        # 1. ingestion
+        g, ing_keys = dag.ingestion_graph(ctx, ds, det_paths)
+        t0 = time.perf_counter()
+        metas.update(ex.run(g))
+        wall["ingestion"] = time.perf_counter() - t0
+        bad = [f"{s}: {metas[k]['reason']}" for s, k in ing_keys.items() if not metas[k]["ok"]]
+        if bad:
+            raise DataError("segmentation ingestion failed: " + "; ".join(bad))
+        per_seg = {s: opts.stages.candidates_from_arrays(cache.arrays(k)) for s, k in ing_keys.items()}
+        all_images = sorted({im for c in per_seg.values() for im in c})
+        images = _selected_images(all_images, opts.limit_images)
+
+        # 2. candidates per (ensemble, image), content-addressed
+        cand_keys: dict[tuple, dict[tuple[int, int], str]] = {}
+        cand_objs: dict[str, set[int]] = {}
+        seg_times: dict[str, float] = {}
+        for ens in opts.ensembles:
+            cand_keys[ens] = {}
+            for im in images:
+                u = _union_candidates([per_seg[s][im] for s in ens], cfg.task)
+                arrays = u.to_arrays()
+                # the key covers what the online stages read (the masks, objects, counts),
+                # not the segmentation times, which only enter the CSV's time column
+                content = {n: a for n, a in arrays.items() if not n.startswith("seg_time")}
+                k = node_key("candidates", STAGE_VERSIONS["candidates"], {}, [dag.arrays_digest(content)])
+                if not cache.has(k):
+                    cache.put(k, arrays, {"key": k, "stage": "candidates", "unit": list(im), "ok": True})
+                cand_keys[ens][im] = k
+                cand_objs[k] = {c.obj_id for c in u.candidates}
+                seg_times[(ens, im)] = u.seg_time
+
+        # 3. query caching
+        needed = sorted({o for objs in cand_objs.values() for o in objs})
+        g, q_keys = dag.query_graph(ctx, ds, needed)
+        t0 = time.perf_counter()
+        metas.update(ex.run(g))
+        wall["query_caching"] = time.perf_counter() - t0
+        q_failed = {o: metas[k]["reason"] for o, k in q_keys.items() if not metas[k]["ok"]}
+
+        # 4. online
+        digests = {im: dag.image_digest(ds, *im) for im in images}
+        graph: dict = {}
+        img_keys: dict[tuple, dict[tuple[int, int], dag.ImageKeys | str]] = {}
+        for ens in opts.ensembles:
+            img_keys[ens] = {}
+            for im in images:
+                ck = cand_keys[ens][im]
+                objs = sorted(cand_objs[ck])
+                bad_q = [o for o in objs if o in q_failed]
+                if bad_q:
+                    img_keys[ens][im] = f"query_caching of obj {bad_q[0]} failed: {q_failed[bad_q[0]]}"
+                    continue
+                qk = {o: q_keys[o] for o in objs}
+                ik = dag.image_keys(cfg, im, digests[im], ck, qk)
+                dag.add_image_nodes(graph, ctx, ik, qk)
+                img_keys[ens][im] = ik
+        t0 = time.perf_counter()
+        metas.update(ex.run(graph))
+        wall["online"] = time.perf_counter() - t0
+
+    # 5. per ensemble: CSV first, then evaluation, then tracking
+    results = [_collect(opts, ds, cache, ens, images, len(all_images), img_keys[ens], ing_keys, q_keys,
+                        seg_times, metas, wall, label_cfg) for ens in opts.ensembles]
+    run = RunResult(results, metas, wall)
+    if opts.track:
+        from bopbench.pipelines.tracking import track_run
+
+        try:
+            track_run(opts, run, label_cfg)
+        except Exception as exc:  # the CSVs and JSONs are on disk already
+            run.tracking_error = f"{type(exc).__name__}: {exc}"
+    return run
+
+
+def _collect(opts, ds, cache, ens, images, n_all, keys, ing_keys, q_keys, seg_times, metas, wall,
+             label_cfg) -> EnsembleResult:
+    from bopbench.datasets.results import results_filename, write_results_csv
+    from bopbench.datasets.types import Estimate
+
+    cfg = opts.cfg
+    label = ensemble_label(ens)
+    out = Path(opts.out_dir) / ds.name / label_cfg / label
+    out.mkdir(parents=True, exist_ok=True)
+    failed: dict[tuple[int, int], str] = {}
+    estimates, times = [], {}
+    stage_sec = {s: 0.0 for s in ONLINE_STAGES}
+    skipped = 0
+    hits = misses = 0
+    used_q: set[int] = set()
+    for im in images:
+        ik = keys[im]
+        if isinstance(ik, str):
+            failed[im] = ik
+            continue
+        ms = {s: metas[k] for s, k in ik.online().items()}
+        for s, m in ms.items():
+            stage_sec[s] += float(m.get("seconds", 0.0))
+            if m.get("ok"):
+                hits += 0 if m.get("ran") else 1
+                misses += 1 if m.get("ran") else 0
+        skipped += len(ms["target_features"].get("skipped", []) or [])
+        used_q.update(int(o) for o, k in q_keys.items() if k in ik.query)
+        if not ms["nms"]["ok"]:
+            m = ms["nms"]
+            failed[im] = f"{m.get('failed_stage', 'nms')}: {m.get('reason', '')}"
+            continue
+        pose_time = sum(float(m.get("seconds", 0.0)) for m in ms.values())
+        st = seg_times[(ens, im)]
+        t_img = pose_time + (st if st >= 0 else 0.0)
+        times[im] = t_img
+        v = cache.arrays(ik.nms)
+        for j in range(len(v["obj_id"])):
+            estimates.append(Estimate(scene_id=im[0], im_id=im[1], obj_id=int(v["obj_id"][j]), score=float(v["score"][j]),
+                                      R=v["R"][j], t=v["t"][j], time=t_img))
+    for s in ens:
+        m = metas[ing_keys[s]]
+        hits += 0 if m.get("ran") else 1
+        misses += 1 if m.get("ran") else 0
+    for o in used_q:
+        m = metas[q_keys[o]]
+        hits += 0 if m.get("ran") else 1
+        misses += 1 if m.get("ran") else 0
+
+    csv_path = out / results_filename(cfg.name, ds.name, ds.split_type)
+    write_results_csv(csv_path, estimates)
+    (out / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2))
+    (out / "failures.json").write_text(json.dumps(
+        {f"{s}/{i}": r for (s, i), r in sorted(failed.items())}, indent=2))
+
+    n = max(len(images), 1)
+    ing_sec = 0.0
+    for s in ens:
+        m = metas[ing_keys[s]]
+        ing_sec += float(m.get("seconds", 0.0)) / max(int(m.get("n_images", 1)), 1)
+    metrics: dict[str, float] = {f"sec_per_image_{s}": stage_sec[s] / n for s in ONLINE_STAGES}
+    metrics["sec_per_image_ingestion"] = ing_sec
+    qs = [float(metas[q_keys[o]].get("seconds", 0.0)) for o in used_q]
+    metrics["sec_per_object_query_caching"] = float(np.mean(qs)) if qs else 0.0
+    mean_time = float(np.mean(list(times.values()))) if times else -1.0
+    metrics.update({"mean_time": mean_time, "fps": 1.0 / mean_time if mean_time > 0 else 0.0,
+                    "cache_hits": float(hits), "cache_misses": float(misses),
+                    "failed_images": float(len(failed)), "n_images": float(len(images)),
+                    "skipped_candidates": float(skipped), "n_estimates": float(len(estimates)),
+                    "wall_seconds_online": wall.get("online", 0.0),
+                    "wall_seconds_query_caching": wall.get("query_caching", 0.0)})
+
+    res = EnsembleResult(ens, label, out, csv_path, len(images), len(estimates), failed, skipped, None, metrics, times)
+    if opts.evaluate:
+        try:
+            ev = _evaluate(ds, estimates, opts, images, n_all)
+            res.evaluation = _json_safe(ev)
+            (out / "evaluation.json").write_text(json.dumps(res.evaluation, indent=2))
+            for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AP", "AP_MSSD", "AP_MSPD"):
+                if k in res.evaluation and res.evaluation[k] is not None:
+                    metrics[k] = float(res.evaluation[k])
+            for obj_id, rec in (res.evaluation.get("per_object") or {}).items():
+                if rec is not None:
+                    metrics[f"recall_obj_{obj_id}"] = float(rec)
+        except Exception as exc:  # the CSV is on disk: report, do not lose it
+            res.errors.append(f"evaluation failed: {type(exc).__name__}: {exc}")
+    return res
+
+
+def failure_summary(run: RunResult) -> str:
+    """Readable lines: how many images failed, and why (grouped by reason)."""
+    lines = []
+    for r in run.results:
+        if not r.failed and not r.skipped_candidates:
+            continue
+        reasons = Counter(reason.split(" (")[0][:160] for reason in r.failed.values())
+        lines.append(f"{r.label}: {len(r.failed)} of {r.n_images} images failed"
+                     + (f", {r.skipped_candidates} candidates skipped" if r.skipped_candidates else ""))
+        for reason, count in reasons.most_common(8):
+            lines.append(f"    {count} x {reason}")
+    return "\n".join(lines)
+
+
+def results_table(run: RunResult) -> str:
+    """The ensemble comparison table: AR (or AP) and FPS per ensemble."""
+    detection = any("AP" in r.metrics for r in run.results)
+    cols = ["AP", "AP_MSSD", "AP_MSPD"] if detection else ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
+    head = f"{'ensemble':<28} {'images':>6} {'failed':>6} " + " ".join(f"{c:>8}" for c in cols) + \
+           f" {'time/img':>9} {'FPS':>7}"
+    lines = [head, "-" * len(head)]
+    for r in run.results:
+        vals = " ".join(f"{r.metrics[c]:8.3f}" if c in r.metrics else f"{'-':>8}" for c in cols)
+        lines.append(f"{r.label:<28} {r.n_images:6d} {len(r.failed):6d} {vals} "
+                     f"{r.metrics['mean_time']:9.3f} {r.metrics['fps']:7.2f}")
+    return "\n".join(lines)

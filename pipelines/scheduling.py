@@ -1,0 +1,135 @@
+"""Executing a node graph on Dask: threaded (default), a LocalCluster, or an existing cluster.
+
+A graph is a plain Dask task dict ``{cache_key: (node_fn, ctx, key, ..., dep_key, ...)}``;
+dependency keys among the arguments are replaced by their node's metadata by Dask. Every
+key of the graph is requested, so the executor gets every node's small metadata back and
+shows one progress bar per stage (tqdm, on stderr).
+"""
+from __future__ import annotations
+
+import contextlib
+import sys
+from collections import defaultdict
+
+from bopbench.core.errors import ConfigError
+from bopbench.pipelines.cache import stage_of
+
+
+class _Bars:
+    """One tqdm bar per stage, created lazily."""
+
+    def __init__(self, totals: dict[str, int], enabled: bool):
+        self.totals = totals
+        self.enabled = enabled
+        self.bars: dict = {}
+
+    def update(self, key: str) -> None:
+        if not self.enabled:
+            return
+        from tqdm import tqdm
+
+        stage = stage_of(key)
+        if stage not in self.bars:
+            self.bars[stage] = tqdm(total=self.totals.get(stage, 0), desc=f"{stage:>16}", unit="node",
+                                    file=sys.stderr, leave=True, dynamic_ncols=True)
+        self.bars[stage].update(1)
+
+    def close(self) -> None:
+        for b in self.bars.values():
+            b.close()
+
+
+class Executor:
+    """Runs node graphs on one scheduler; use as a context manager.
+
+    Args:
+        workers: None → Dask's threaded scheduler (``threads`` threads, default: CPU count);
+            N → a ``distributed.LocalCluster`` of N single-threaded worker processes
+            (dashboard on 127.0.0.1, random port).
+        scheduler: address of an existing Dask scheduler, e.g. ``tcp://10.0.0.5:8786``.
+        threads: threads of the threaded scheduler.
+        progress: show a progress bar per stage.
+    """
+
+    def __init__(self, workers: int | None = None, scheduler: str | None = None, threads: int | None = None,
+                 progress: bool = True):
+        if workers is not None and scheduler is not None:
+            raise ConfigError("--workers and --scheduler: give one or the other, not both")
+        if workers is not None and workers < 1:
+            raise ConfigError(f"--workers: expected >= 1, got {workers}")
+        self.workers = workers
+        self.scheduler = scheduler
+        self.threads = threads
+        self.progress = progress
+        self._cluster = None
+        self._client = None
+
+    @property
+    def kind(self) -> str:
+        if self.scheduler:
+            return f"distributed:{self.scheduler}"
+        if self.workers:
+            return f"local-cluster:{self.workers}"
+        return f"threaded:{self.threads or 'auto'}"
+
+    def __enter__(self) -> "Executor":
+        if self.workers is not None or self.scheduler is not None:
+            from distributed import Client, LocalCluster
+
+            if self.scheduler:
+                self._client = Client(self.scheduler, timeout=30)
+            else:
+                self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
+                                             host="127.0.0.1", dashboard_address="127.0.0.1:0")
+                self._client = Client(self._cluster)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        with contextlib.suppress(Exception):
+            if self._client is not None:
+                self._client.close()
+        with contextlib.suppress(Exception):
+            if self._cluster is not None:
+                self._cluster.close()
+        self._client = self._cluster = None
+
+    def run(self, graph: dict) -> dict[str, dict]:
+        """Compute every node of ``graph``; returns ``{key: metadata}``."""
+        keys = list(graph)
+        if not keys:
+            return {}
+        totals: dict[str, int] = defaultdict(int)
+        for k in keys:
+            totals[stage_of(k)] += 1
+        bars = _Bars(dict(totals), self.progress)
+        try:
+            if self._client is None:
+                return self._run_threaded(graph, keys, bars)
+            return self._run_distributed(graph, keys, bars)
+        finally:
+            bars.close()
+
+    def _run_threaded(self, graph: dict, keys: list[str], bars: _Bars) -> dict[str, dict]:
+        import dask.threaded
+        from dask.callbacks import Callback
+
+        def posttask(key, result, dsk, state, worker_id):
+            bars.update(key)
+
+        with Callback(posttask=posttask):
+            results = dask.threaded.get(graph, keys, num_workers=self.threads)
+        return dict(zip(keys, results))
+
+    def _run_distributed(self, graph: dict, keys: list[str], bars: _Bars) -> dict[str, dict]:
+        from distributed import as_completed
+
+        futures = self._client.get(graph, keys, sync=False)
+        out: dict[str, dict] = {}
+        try:
+            for fut in as_completed(futures):
+                out[fut.key] = fut.result()
+                bars.update(fut.key)
+        finally:
+            for f in futures:
+                f.release()
+        return out

@@ -1,0 +1,188 @@
+"""``build_report``: the dashboard of a bench, from its tracked MLflow runs only.
+
+Writes into ``out_dir``::
+
+    index.html                  self-contained page (plotly.js inlined once, PNGs as data URIs)
+    figures/scatter.png         AR vs FPS with the Pareto front
+    figures/table_<task>.png    per-dataset table(s)
+    figures/ensembles.png       ensemble comparison
+    figures/stage_times.png     stage-time breakdown
+    figures/recall.png          per-object recall heat map
+    overlays/overlay_*.png      qualitative overlays of one run
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import html
+import logging
+import shutil
+from pathlib import Path
+
+from bopbench.reports import ensembles as ens_mod
+from bopbench.reports import overlays as ov_mod
+from bopbench.reports import recall as rec_mod
+from bopbench.reports import scatter as sc_mod
+from bopbench.reports import stage_times as st_mod
+from bopbench.reports import tables as tab_mod
+from bopbench.reports.page import Section, figure_html, render_page
+from bopbench.reports.runs import MISSING, STAGES, RunRecord, display_order, fmt, load_runs, unique_labels
+
+log = logging.getLogger(__name__)
+
+
+def _runs_html(runs: list[RunRecord]) -> str:
+    labels = unique_labels(runs)
+    esc = html.escape
+    cols = ["score", "FPS", "s / image"] + [f"{s}" for s in STAGES] + ["failed images", "images"]
+    rows = []
+    for r in runs:
+        vals = [fmt(r.score), fmt(r.fps, 2), fmt(r.sec_per_image)]
+        vals += [fmt(r.metrics.get(f"sec_per_image_{s}"), 4) for s in STAGES]
+        vals += [fmt(r.metrics.get(k), 0) for k in ("failed_images", "n_images")]
+        cells = "".join(f"<td class='num{' missing' if v == MISSING else ''}'>{v}</td>" for v in vals)
+        rows.append(f"<tr><td>{esc(labels[r.run_id])}</td><td>{esc(r.task)}</td><td><code>{esc(r.run_id[:12])}</code></td>"
+                    f"<td>{esc(r.score_name)}</td>{cells}</tr>")
+    head = "".join(f"<th>{esc(c)}</th>" for c in cols)
+    return (f"<table class='bop-table runs'><thead><tr><th>run</th><th>task</th><th>id</th><th>metric</th>{head}</tr>"
+            f"</thead><tbody>{''.join(rows)}</tbody></table>")
+
+
+def build_report(tracking_uri: str, experiment: str = "bopbench", runs_filter: str | None = None, *,
+                 out_dir: Path, dataset_root: Path | None = None, overlay_run: str | None = None,
+                 n_overlays: int = 4) -> Path:
+    """Build the report of ``experiment``'s child runs into ``out_dir``; return ``out_dir/index.html``.
+
+    Args:
+        tracking_uri: MLflow tracking URI of the bench (e.g. ``sqlite:///out/mlflow.db``).
+        experiment: experiment name.
+        runs_filter: None (all child runs), a parent run id, or an MLflow filter string
+            (see :func:`bopbench.reports.runs.load_runs`).
+        out_dir: output folder (created; previous figures/overlays in it are replaced).
+        dataset_root: BOP_ROOT for the overlays' images; default: the run's ``dataset_root``
+            (or ``bop_root``) param/tag. Without one, the overlay section says so.
+        overlay_run: run id (or unique prefix / run name) for the overlays; default: best score.
+        n_overlays: number of overlay images (0 = none).
+
+    Raises:
+        ReportError: unknown experiment, invalid filter, no matching run, unknown overlay run.
+    """
+    runs = display_order(load_runs(tracking_uri, experiment, runs_filter))
+    out_dir = Path(out_dir)
+    fig_dir, ov_dir = out_dir / "figures", out_dir / "overlays"
+    for d in (fig_dir, ov_dir):
+        if d.exists():
+            shutil.rmtree(d)
+        d.mkdir(parents=True)
+    overlay_target = ov_mod.choose_run(runs, overlay_run)
+
+    import plotly.offline
+
+    sections: list[Section] = []
+    data: dict = {"experiment": experiment, "tracking_uri": tracking_uri, "runs_filter": runs_filter,
+                  "runs": [{"run_id": r.run_id, "label": r.label, "dataset": r.dataset, "ensemble": r.ensemble,
+                            "config": r.config, "task": r.task, "metrics": r.metrics} for r in runs]}
+
+    # 1. AR vs FPS
+    sc = sc_mod.scatter_data(runs)
+    sc_mod.scatter_png(sc, fig_dir / "scatter.png")
+    body = figure_html(sc_mod.scatter_figure(sc), "fig-scatter")
+    if sc.unplotted:
+        items = "; ".join(f"{html.escape(lab)} ({html.escape(why)})" for lab, why in sc.unplotted)
+        body += f'<p class="note">Not plotted (missing metrics, listed in the runs table below): {items}.</p>'
+    sections.append(Section(
+        "scatter", "Accuracy vs speed",
+        "Each point is one tracked run (one dataset × segmentation ensemble × config): its BOP score "
+        "(AR for BOP19, AP for BOP24) against images per second. Colour = segmentation ensemble, shape = "
+        "config. Runs with a dark outline lie on the <b>Pareto front</b> (dashed): no other run is both more "
+        "accurate and faster. Hover a point for its config.", body, "figures/scatter.png"))
+    data["scatter"] = [{"dataset": p.dataset, "task": p.task, "front": list(p.front),
+                        "points": [{"run_id": q.run_id, "score": q.score, "fps": q.fps, "ensemble": q.ensemble,
+                                    "config": q.config} for q in p.points]} for p in sc.panels]
+    data["unplotted"] = [list(u) for u in sc.unplotted]
+
+    # 2. per-dataset tables
+    tables = tab_mod.dataset_tables(runs)
+    body = ""
+    for t in tables:
+        tab_mod.table_png(t, fig_dir / f"table_{t.task}.png")
+        body += f"<h3>{html.escape(t.task)} — {html.escape(t.score_name)}</h3>" + tab_mod.table_html(t)
+    sections.append(Section(
+        "table", "Per-dataset results",
+        "Score per dataset, the mean over the datasets and the mean seconds per image, grouped by "
+        "segmentation ensemble (as in FreeZeV2's Table 3). The best value of each column is <b>bold</b> "
+        "(highest score, lowest time); a dash marks a metric that was not logged (the mean and time need "
+        "every dataset of the row). If a combination was run several times, its latest run is used.",
+        body, f"figures/table_{tables[0].task}.png" if tables else None))
+    data["tables"] = [{"task": t.task, "columns": list(t.columns), "rows": [list(r) for r in t.rows],
+                       "values": [list(v) for v in t.values], "bold": sorted(list(b) for b in t.bold)} for t in tables]
+
+    # 3. ensembles
+    stats = ens_mod.ensemble_stats(runs)
+    gains = ens_mod.union_gains(runs)
+    ens_mod.ensemble_png(stats, gains, fig_dir / "ensembles.png")
+    body = figure_html(ens_mod.ensemble_figure(stats, gains), "fig-ensembles") + ens_mod.gains_html(gains)
+    sections.append(Section(
+        "ensembles", "Segmentation ensembles",
+        "Mean score and mean seconds per image of each segmentation ensemble (bars coloured by ensemble, "
+        "hatched by config). A union (e.g. <code>a+b</code>) is compared with its best member on the datasets "
+        "where both were run with the same config; bars average over the datasets each ensemble was run "
+        "on (hover for the list). The number above a union's bar and the table give the "
+        "gain in score; the time ratio is what the union costs relative to that member.",
+        body, "figures/ensembles.png"))
+    data["ensembles"] = [vars(s) | {"datasets": list(s.datasets)} for s in stats]
+    data["gains"] = [vars(g) | {"datasets": list(g.datasets)} for g in gains]
+
+    # 4. stage times
+    st = st_mod.stage_times(runs)
+    st_mod.stage_png(st, fig_dir / "stage_times.png")
+    body = figure_html(st_mod.stage_figure(st), "fig-stages")
+    missing = [f"{html.escape(st.labels[i])}: {', '.join(st.missing(i))}" for i in range(len(st.labels)) if st.missing(i)]
+    if missing:
+        body += f'<p class="note">Stages not logged (marked *; drawn as gaps): {"; ".join(missing)}.</p>'
+    sections.append(Section(
+        "stages", "Where the time goes",
+        "Seconds per image spent in each online stage (segmentation ingestion, target features, matching, "
+        "refinement, NMS), stacked per run. Query caching renders and describes each object model once, "
+        "offline; it is shown apart, in seconds per object.", body, "figures/stage_times.png"))
+    data["stage_times"] = {"run_ids": list(st.run_ids), "seconds": {k: list(v) for k, v in st.seconds.items()},
+                           "query_caching": list(st.query_caching)}
+
+    # 5. recall
+    panels = rec_mod.recall_panels(runs)
+    if panels:
+        rec_mod.recall_png(panels, fig_dir / "recall.png")
+        body = figure_html(rec_mod.recall_figure(panels), "fig-recall")
+    else:
+        body = '<p class="note">No per-object recall (<code>recall_obj_&lt;id&gt;</code>) metrics were logged.</p>'
+    sections.append(Section(
+        "recall", "Per-object recall",
+        "Recall of each object (rows) in each run (columns), one map per dataset: dark cells show where a "
+        "method fails. Grey cells with a dash: not logged.", body, "figures/recall.png" if panels else None))
+    data["recall"] = [{"dataset": p.dataset, "obj_ids": list(p.obj_ids), "run_ids": list(p.run_ids),
+                       "recall": [list(r) for r in p.recall]} for p in panels]
+
+    # 6. overlays
+    ovs = ov_mod.build_overlays(overlay_target, tracking_uri, dataset_root, ov_dir, n_overlays)
+    if ovs.note:
+        log.warning("report overlays: %s", ovs.note)
+    sections.append(Section(
+        "overlays", "Qualitative results",
+        "Left: each estimated model rendered at its estimated pose (translucent fill, contour) on the input "
+        "image, labelled with its MSSD to the closest ground-truth instance of that object; green below "
+        f"{ov_mod.GOOD_FRACTION:g}·diameter, amber below {ov_mod.FAIR_FRACTION:g}·diameter, red above. Right: "
+        "the ground-truth poses rendered the same way.", ov_mod.overlays_html(ovs), None))
+    data["overlays"] = ov_mod.overlays_data(ovs)
+
+    # 7. runs
+    sections.append(Section("runs", "All runs",
+                            "Every run of the report with its main metrics; a dash marks a metric that was not logged.",
+                            _runs_html(runs)))
+
+    now = _dt.datetime.now().strftime("%Y-%m-%d %H:%M")
+    esc = html.escape
+    meta = (f"experiment <code>{esc(experiment)}</code> · store <code>{esc(tracking_uri)}</code> · "
+            f"{len(runs)} runs" + (f" · filter <code>{esc(runs_filter)}</code>" if runs_filter else "") + f" · built {now}")
+    page = render_page("bopbench report", meta, sections, data, plotly.offline.get_plotlyjs())
+    index = out_dir / "index.html"
+    index.write_text(page, encoding="utf-8")
+    return index

@@ -1,0 +1,411 @@
+"""Feature matching: sparse-to-dense correspondences and batched triplet RANSAC.
+
+Paper, "Our method" → Feature Matching. For every sparse target point its ``k`` nearest
+query points by cosine similarity of the fused features give the correspondence set C
+(Eq. 3). RANSAC samples triplets of correspondences (three *distinct* target points, one of
+the ``k`` query neighbours each), prunes the triplets whose edge lengths disagree between
+target and query (ratio outside ``[r, 1/r]``, ``r = cfg.edge_ratio_min``) or exceed the
+object's diameter, estimates one rigid transform per surviving triplet (batched Kabsch/SVD,
+reflections corrected) and scores every hypothesis over ALL correspondences:
+
+- inliers: ``||R p_Q + t - p_T|| < tau_inlier = cfg.tau_inlier_rel * diameter`` (Eq. 4);
+- ``cfg.score == "feature"``: ``S_feat = (1/|P_T^sparse|) * sum_j max_{i: (j,i) inlier} cos(f_T^j, f_Q^i)``
+  (Eq. 5). Choice: each target point counts at most once, with its best inlier
+  correspondence, so the score lies in [0, 1] like the inlier ratio (with ``k = 10`` the
+  literal sum over inlier pairs would reward target points with many near-duplicate
+  neighbours);
+- ``cfg.score == "inliers"``: the plain inlier ratio over ``P_T^sparse``, i.e. the
+  fraction of target points with at least one inlier correspondence (paper ablation).
+
+The best hypothesis wins (ties: the first sampled). Distances are evaluated as one GEMM per
+chunk of hypotheses (``||R q + t - p||^2`` expanded into 17 products of per-correspondence
+and per-hypothesis terms, coordinates centred so float32 is exact enough), which keeps the
+whole scoring in torch on the CPU or GPU. Seeded with a ``torch.Generator``: the same seed
+gives the same pose.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+import torch
+
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.core.transforms import kabsch, kabsch_batched
+from bopbench.stages.config import MatchingConfig
+
+SCORES = ("feature", "inliers")
+#: triplets whose shortest target or query edge is below this fraction of the diameter are degenerate.
+MIN_EDGE_REL = 1e-3
+#: triplets whose query triangle area is below this fraction of diameter^2 are (nearly) collinear.
+MIN_AREA_REL = 1e-4
+#: hypotheses scored per GEMM chunk (keeps the (chunk, |C|) distance block in cache).
+SCORE_CHUNK = 256
+
+
+@dataclass(frozen=True, eq=False)
+class CoarsePose:
+    """The best RANSAC hypothesis for one candidate mask, with diagnostics.
+
+    Attributes:
+        R: (3, 3) float64 model -> camera rotation; t: (3,) float64 mm (``x_cam = R x_model + t``).
+        score: the RANSAC score of the best hypothesis (``S_feat^coarse`` or the inlier ratio, per ``score_kind``).
+        s_feat: ``S_feat^coarse`` (Eq. 5) of the best hypothesis; inlier_ratio: its inlier ratio over P_T^sparse.
+        n_inliers: target points with at least one inlier correspondence; n_inlier_corr: inlier correspondences.
+        n_target_points / n_query_points / n_correspondences: |P_T^sparse|, |P_Q|, |C|.
+        iterations: triplets sampled; n_valid_hypotheses: triplets that passed pruning and were scored.
+        seconds: wall time of the whole stage; seconds_scoring: of the hypothesis scoring only.
+        valid: False for degenerate input (too few points, no valid triplet); then score = 0.
+        reason: why not valid ("" when valid).
+        corr_target_idx / corr_query_idx: (C,) int64 the correspondences (target point j, query point i),
+            k per target point in descending cosine; corr_cos: (C,) float32 their cosine similarity.
+        tau_inlier: mm; diameter: mm; seed: the RANSAC seed; score_kind: "feature" | "inliers".
+    """
+
+    R: np.ndarray
+    t: np.ndarray
+    score: float
+    s_feat: float
+    inlier_ratio: float
+    n_inliers: int
+    n_inlier_corr: int
+    n_target_points: int
+    n_query_points: int
+    n_correspondences: int
+    iterations: int
+    n_valid_hypotheses: int
+    seconds: float
+    seconds_scoring: float
+    valid: bool
+    reason: str
+    corr_target_idx: np.ndarray = field(repr=False)
+    corr_query_idx: np.ndarray = field(repr=False)
+    corr_cos: np.ndarray = field(repr=False)
+    tau_inlier: float = 0.0
+    diameter: float = 0.0
+    seed: int = 0
+    score_kind: str = "feature"
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        """Plain arrays (one 0-d array per scalar field)."""
+        return {f.name: np.asarray(getattr(self, f.name)) for f in fields(self)}
+
+    @classmethod
+    def from_arrays(cls, d: dict[str, np.ndarray]) -> "CoarsePose":
+        """Inverse of :meth:`to_arrays`."""
+        return cls(**_unpack(cls, d))
+
+    def __eq__(self, other: object) -> bool:
+        return _fields_equal(self, other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+def _unpack(cls, d: dict[str, np.ndarray]) -> dict:
+    """Turn the 0-d arrays of ``to_arrays`` back into Python scalars of the declared type."""
+    out = {}
+    for f in fields(cls):
+        v = np.asarray(d[f.name])
+        if v.ndim == 0:
+            item = v.item()
+            if v.dtype.kind in "US":
+                item = str(item)
+            elif v.dtype.kind == "b":
+                item = bool(item)
+            elif v.dtype.kind in "iu":
+                item = int(item)
+            elif v.dtype.kind == "f":
+                item = float(item)
+            out[f.name] = item
+        else:
+            out[f.name] = v.copy()
+    return out
+
+
+def _fields_equal(a: object, b: object) -> bool:
+    if type(a) is not type(b):
+        return NotImplemented  # type: ignore[return-value]
+    for f in fields(a):  # type: ignore[arg-type]
+        x, y = getattr(a, f.name), getattr(b, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            if not np.array_equal(np.asarray(x), np.asarray(y)):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+# -- input access (duck-typed on the teammates' QueryFeatures / TargetFeatures) ---------------
+def _get(obj: object, names: tuple[str, ...], what: str) -> np.ndarray:
+    for n in names:
+        v = getattr(obj, n, None)
+        if v is not None:
+            return v
+    raise DataError(f"{type(obj).__name__} [{'|'.join(names)}]: missing {what}")
+
+
+def target_arrays(target: object) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) float64 sparse target points (camera frame, mm) and (n, D) fused features."""
+    pts = np.asarray(_get(target, ("sparse_points", "points_sparse", "points"), "sparse target points"), dtype=np.float64)
+    feats = np.asarray(_get(target, ("sparse_features", "features", "fused"), "sparse target features"), dtype=np.float32)
+    pts = pts.reshape(-1, 3)
+    if feats.ndim != 2 or len(feats) != len(pts):
+        raise DataError(f"{type(target).__name__} [sparse_features]: expected ({len(pts)}, D), got {feats.shape}")
+    if not (np.isfinite(pts).all() and np.isfinite(feats).all()):
+        raise DataError(f"{type(target).__name__} [sparse_points/sparse_features]: non-finite values; "
+                        "target points must come from valid depth")
+    return pts, feats
+
+
+def query_arrays(query: object) -> tuple[np.ndarray, np.ndarray, float]:
+    """(N, 3) float64 query points (model frame, mm), (N, D) fused features, diameter mm."""
+    pts = np.asarray(_get(query, ("points",), "query points"), dtype=np.float64).reshape(-1, 3)
+    feats = np.asarray(_get(query, ("features", "fused"), "query features"), dtype=np.float32)
+    if feats.ndim != 2 or len(feats) != len(pts):
+        raise DataError(f"{type(query).__name__} [features]: expected ({len(pts)}, D), got {feats.shape}")
+    diameter = float(_get(query, ("diameter",), "object diameter"))
+    return pts, feats, diameter
+
+
+def correspondences(f_target: torch.Tensor, f_query: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-``k`` cosine neighbours target -> query.
+
+    Args:
+        f_target: (n, D) float32; f_query: (N, D) float32 (normalised here; zero rows stay zero).
+    Returns:
+        idx (n, k') int64 query indices and cos (n, k') float32, descending per row, k' = min(k, N).
+    """
+    ft = torch.nn.functional.normalize(f_target, dim=1)
+    fq = torch.nn.functional.normalize(f_query, dim=1)
+    sim = ft @ fq.T
+    cos, idx = torch.topk(sim, min(k, fq.shape[0]), dim=1, largest=True, sorted=True)
+    return idx, cos
+
+
+def _distinct_triplets(n: int, b: int, gen: torch.Generator) -> torch.Tensor:
+    """(b, 3) int64 triplets of distinct indices in [0, n), uniformly over ordered triplets."""
+    a = torch.randint(0, n, (b,), generator=gen)
+    c1 = torch.randint(0, n - 1, (b,), generator=gen)
+    c1 = c1 + (c1 >= a).long()
+    c2 = torch.randint(0, n - 2, (b,), generator=gen)
+    lo, hi = torch.minimum(a, c1), torch.maximum(a, c1)
+    c2 = c2 + (c2 >= lo).long()
+    c2 = c2 + (c2 >= hi).long()
+    return torch.stack([a, c1, c2], dim=1)
+
+
+def _edge_lengths(tri: torch.Tensor) -> torch.Tensor:
+    """(B, 3, 3) triangles -> (B, 3) edge lengths |01|, |12|, |20|."""
+    return torch.stack(
+        [
+            (tri[:, 0] - tri[:, 1]).norm(dim=1),
+            (tri[:, 1] - tri[:, 2]).norm(dim=1),
+            (tri[:, 2] - tri[:, 0]).norm(dim=1),
+        ],
+        dim=1,
+    )
+
+
+def triplet_mask(tri_t: torch.Tensor, tri_q: torch.Tensor, diameter: float, edge_ratio_min: float) -> torch.Tensor:
+    """Which triplets survive pruning.
+
+    Args:
+        tri_t: (B, 3, 3) target triangle vertices (mm); tri_q: (B, 3, 3) query triangle vertices (mm).
+    Returns:
+        (B,) bool: every edge ratio ``min(e_T, e_Q) / max(e_T, e_Q) >= edge_ratio_min``, no
+        target or query edge longer than the diameter, none shorter than
+        ``MIN_EDGE_REL * diameter``, query triangle not collinear.
+    """
+    et = _edge_lengths(tri_t)
+    eq = _edge_lengths(tri_q)
+    ratio = torch.minimum(et, eq) / torch.maximum(et, eq).clamp_min(1e-12)
+    ok = (ratio >= edge_ratio_min).all(dim=1)
+    ok &= (et <= diameter).all(dim=1) & (eq <= diameter).all(dim=1)
+    ok &= (torch.minimum(et, eq) >= MIN_EDGE_REL * diameter).all(dim=1)
+    area2 = torch.linalg.cross(tri_q[:, 1] - tri_q[:, 0], tri_q[:, 2] - tri_q[:, 0], dim=1).norm(dim=1)
+    ok &= area2 >= 2.0 * MIN_AREA_REL * diameter * diameter
+    return ok
+
+
+def _corr_design(p_t: torch.Tensor, p_q: torch.Tensor) -> torch.Tensor:
+    """(17, C) per-correspondence terms of ``||R q + t - p||^2`` (see :func:`_hyp_design`)."""
+    outer = (p_t[:, :, None] * p_q[:, None, :]).reshape(-1, 9)  # p_a q_b, row-major (a, b)
+    sq = (p_t * p_t).sum(1, keepdim=True) + (p_q * p_q).sum(1, keepdim=True)
+    one = torch.ones_like(sq)
+    return torch.cat([outer, p_t, p_q, one, sq], dim=1).T.contiguous()
+
+
+def _hyp_design(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """(B, 17) per-hypothesis terms: ``[-2 R_ab, -2 t, 2 R^T t, |t|^2, 1]``."""
+    rtt = torch.einsum("bji,bj->bi", R, t)
+    return torch.cat(
+        [-2.0 * R.reshape(-1, 9), -2.0 * t, 2.0 * rtt, (t * t).sum(1, keepdim=True), torch.ones_like(t[:, :1])], dim=1
+    )
+
+
+def score_hypotheses(
+    R: torch.Tensor,
+    t: torch.Tensor,
+    design: torch.Tensor,
+    corr_cos: torch.Tensor,
+    n_target: int,
+    k: int,
+    tau: float,
+    kind: str,
+) -> torch.Tensor:
+    """Scores of B hypotheses over all correspondences (grouped k per target point).
+
+    Args:
+        R: (B, 3, 3), t: (B, 3) hypotheses in the centred frames; design: (17, C) from
+        :func:`_corr_design`; corr_cos: (C,) cosines, C = n_target * k, descending per group.
+    Returns:
+        (B,) float32 ``S_feat`` (Eq. 5, best inlier per target point) or inlier ratio.
+    """
+    w = _hyp_design(R, t)
+    out = torch.empty(len(w), dtype=torch.float32, device=w.device)
+    tau2 = float(tau) ** 2
+    for s in range(0, len(w), SCORE_CHUNK):
+        inl = (w[s : s + SCORE_CHUNK] @ design) < tau2
+        if kind == "feature":
+            best = torch.where(inl, corr_cos, -2.0).view(-1, n_target, k).amax(dim=2)
+            out[s : s + SCORE_CHUNK] = torch.where(best > -1.5, best, 0.0).sum(dim=1) / n_target
+        else:
+            out[s : s + SCORE_CHUNK] = inl.view(-1, n_target, k).any(dim=2).sum(dim=1).float() / n_target
+    return out
+
+
+def pose_scores(
+    R: np.ndarray,
+    t: np.ndarray,
+    p_target: np.ndarray,
+    p_query: np.ndarray,
+    corr_target_idx: np.ndarray,
+    corr_query_idx: np.ndarray,
+    corr_cos: np.ndarray,
+    n_target: int,
+    tau: float,
+) -> tuple[float, float, int, int]:
+    """Eq. 5 and the inlier ratio of ONE pose (float64 reference, also used by refinement).
+
+    Args:
+        R (3, 3), t (3,) mm: model -> camera; p_target (n, 3) camera mm; p_query (N, 3) model mm;
+        corr_*: (C,) the correspondences; n_target = |P_T^sparse|; tau mm.
+    Returns:
+        (S_feat, inlier_ratio, n_inlier_target_points, n_inlier_correspondences).
+    """
+    if n_target == 0 or len(corr_target_idx) == 0:
+        return 0.0, 0.0, 0, 0
+    q = p_query[corr_query_idx] @ np.asarray(R).T + np.asarray(t).reshape(1, 3)
+    d = np.linalg.norm(q - p_target[corr_target_idx], axis=1)
+    inl = d < tau
+    best = np.full(n_target, -np.inf)
+    np.maximum.at(best, corr_target_idx[inl], corr_cos[inl].astype(np.float64))
+    hit = np.isfinite(best)
+    return float(best[hit].sum() / n_target), float(hit.sum() / n_target), int(hit.sum()), int(inl.sum())
+
+
+def _invalid(reason: str, n_t: int, n_q: int, cfg: MatchingConfig, diameter: float, seed: int, t0: float,
+             p_target: np.ndarray, corr=None, iterations: int = 0) -> CoarsePose:
+    t = p_target.mean(0) if len(p_target) else np.zeros(3)
+    ci, cq, cc = corr if corr is not None else (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32))
+    return CoarsePose(
+        R=np.eye(3), t=np.asarray(t, dtype=np.float64), score=0.0, s_feat=0.0, inlier_ratio=0.0,
+        n_inliers=0, n_inlier_corr=0, n_target_points=n_t, n_query_points=n_q, n_correspondences=len(ci),
+        iterations=iterations, n_valid_hypotheses=0, seconds=time.perf_counter() - t0, seconds_scoring=0.0,
+        valid=False, reason=reason, corr_target_idx=ci, corr_query_idx=cq, corr_cos=cc,
+        tau_inlier=float(cfg.tau_inlier_rel * diameter), diameter=float(diameter), seed=int(seed), score_kind=cfg.score,
+    )
+
+
+def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -> CoarsePose:
+    """The coarse pose of one candidate: top-k matching, then batched triplet RANSAC.
+
+    Args:
+        target: TargetFeatures-like, with ``sparse_points`` (n, 3) camera mm and
+            ``sparse_features`` (n, D) fused.
+        query: QueryFeatures-like, with ``points`` (N, 3) model mm, ``features`` (N, D), ``diameter`` mm.
+        cfg: matching section; seed: RANSAC seed (same seed, same pose).
+    Returns:
+        :class:`CoarsePose`; ``valid=False`` with a ``reason`` (never an exception) when there
+        are fewer than 3 target/query points or no triplet survives pruning.
+    """
+    t0 = time.perf_counter()
+    if cfg.score not in SCORES:
+        raise ConfigError(f"matching.score: unknown score {cfg.score!r}; expected one of {SCORES}")
+    if cfg.k < 1 or cfg.ransac_iterations < 0:
+        raise ConfigError(f"matching: k must be >= 1 and ransac_iterations >= 0, got k={cfg.k}, "
+                          f"ransac_iterations={cfg.ransac_iterations}")
+    p_t, f_t = target_arrays(target)
+    p_q, f_q, diameter = query_arrays(query)
+    if len(p_t) and len(p_q) and f_t.shape[1] != f_q.shape[1]:
+        raise DataError(f"target/query features: dimensions differ ({f_t.shape[1]} vs {f_q.shape[1]}); "
+                        "both must come from the same backends and PCA basis")
+    n_t, n_q = len(p_t), len(p_q)
+    if not diameter > 0:
+        raise DataError(f"query [diameter]: must be > 0 mm, got {diameter}")
+    if n_t < 3 or n_q < 3:
+        return _invalid(f"too few points: {n_t} target, {n_q} query (need >= 3 each)",
+                        n_t, n_q, cfg, diameter, seed, t0, p_t)
+
+    with torch.inference_mode():
+        ft = torch.from_numpy(np.ascontiguousarray(f_t))
+        fq = torch.from_numpy(np.ascontiguousarray(f_q))
+        idx, cos = correspondences(ft, fq, cfg.k)
+        k = idx.shape[1]
+        corr_t = torch.arange(n_t).repeat_interleave(k)
+        corr_q = idx.reshape(-1)
+        corr_c = cos.reshape(-1).contiguous()
+        corr_np = (corr_t.numpy().astype(np.int64), corr_q.numpy().astype(np.int64), corr_c.numpy().astype(np.float32))
+
+        c_t = p_t.mean(0)
+        c_q = p_q.mean(0)
+        pt = torch.from_numpy((p_t - c_t).astype(np.float32))
+        pq = torch.from_numpy((p_q - c_q).astype(np.float32))
+        cand_t = pt[corr_t]  # (C, 3)
+        cand_q = pq[corr_q]
+        design = _corr_design(cand_t, cand_q)
+        gen = torch.Generator().manual_seed(int(seed))
+        tau = float(cfg.tau_inlier_rel * diameter)
+
+        best_score, best_R, best_t, best_tri = -1.0, None, None, None
+        n_valid = 0
+        t_score = 0.0
+        remaining = int(cfg.ransac_iterations)
+        bs = max(1, int(cfg.batch_size))
+        while remaining > 0:
+            b = min(bs, remaining)
+            remaining -= b
+            tj = _distinct_triplets(n_t, b, gen)  # (b, 3) target point ids
+            rk = torch.randint(0, k, (b, 3), generator=gen)
+            ci = tj * k + rk  # correspondence ids
+            tri_t, tri_q = cand_t[ci], cand_q[ci]  # (b, 3, 3)
+            ok = triplet_mask(tri_t, tri_q, diameter, cfg.edge_ratio_min)
+            if not bool(ok.any()):
+                continue
+            ci, tri_t, tri_q = ci[ok], tri_t[ok], tri_q[ok]
+            R, t = kabsch_batched(tri_q, tri_t)
+            ts = time.perf_counter()
+            scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score)
+            t_score += time.perf_counter() - ts
+            n_valid += len(ci)
+            j = int(torch.argmax(scores))
+            if float(scores[j]) > best_score:
+                best_score, best_tri = float(scores[j]), ci[j].numpy().copy()
+
+    if best_tri is None:
+        return _invalid(f"no valid triplet among {cfg.ransac_iterations} sampled (edge ratio >= {cfg.edge_ratio_min}, "
+                        f"edges <= diameter {diameter:.1f} mm)", n_t, n_q, cfg, diameter, seed, t0, p_t,
+                        corr_np, int(cfg.ransac_iterations))
+
+    # The winning triplet's transform again in float64, in the original (uncentred) frames.
+    R64, t64 = kabsch(p_q[corr_np[1][best_tri]], p_t[corr_np[0][best_tri]])
+    s_feat, ratio, n_in, n_in_corr = pose_scores(R64, t64, p_t, p_q, *corr_np, n_t, tau)
+    return CoarsePose(
+        R=R64, t=t64, score=s_feat if cfg.score == "feature" else ratio, s_feat=s_feat, inlier_ratio=ratio,
+        n_inliers=n_in, n_inlier_corr=n_in_corr, n_target_points=n_t, n_query_points=n_q,
+        n_correspondences=len(corr_np[0]), iterations=int(cfg.ransac_iterations), n_valid_hypotheses=n_valid,
+        seconds=time.perf_counter() - t0, seconds_scoring=t_score, valid=True, reason="",
+        corr_target_idx=corr_np[0], corr_query_idx=corr_np[1], corr_cos=corr_np[2],
+        tau_inlier=tau, diameter=float(diameter), seed=int(seed), score_kind=cfg.score,
+    )

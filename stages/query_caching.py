@@ -1,0 +1,330 @@
+"""Stage 2, query caching (offline, once per object model): ``query_features(...) -> QueryFeatures``.
+
+1. ``P_Q^raw``: ``n_points_raw`` Poisson-disk samples of the model surface (Open3D, seeded),
+   with the mesh's outward normals.
+2. Views: the vertices of an icosphere subdivided ``icosphere_subdivisions`` times (162 for 2)
+   are viewing directions; the camera looks at the model's bounding-box centre from distance
+   ``diameter / object_fill`` with focal ``image_size`` px, so the diameter spans
+   ``object_fill`` (50 %) of the ``image_size`` (480) image. Colour and depth are rendered
+   with the shared renderer.
+3. Visual features: each view's object crop (the smallest square around the rendered mask,
+   exactly as targets are cropped) is resized to ``crop_size`` and encoded in batches of
+   ``n_views_batch``; a sample point is visible in a view when its projected depth agrees with
+   the rendered depth at its pixel within ``visibility_tol_rel * diameter``; its feature there is
+   the bilinear sample of the map (= the map upsampled bilinearly to pixels, read at the point's
+   pixel), L2-normalised. Per point, the weighted mean over the views where it is visible, weight
+   ``|cos|`` of the angle between the surface normal and the viewing ray (``view_weight="cosine"``;
+   ``"uniform"``: weight 1).
+4. ``P_Q``: the points visible in >= ``min_views`` (V = 18) views, subsampled (seed 0, uniform)
+   to ``n_points`` when more.
+5. Geometric descriptors at scales ``geo_scales`` x diameter from the neighbourhoods in the
+   support cloud = ``P_Q^raw`` voxelised at ``geo_voxel_rel * diameter`` (normals estimated with
+   radius ``normal_radius_rel * diameter``, oriented like the mesh normals).
+6. Fusion (``bopbench.stages.fusion``): PCA of the visual part to ``len(geo_scales) * geo_dim``,
+   each scale's geometric descriptor PCA'd to ``geo_dim``; fused ``[norm(PCA(f_vis)),
+   norm(f_geo)] / sqrt(2)``, unit norm, ``2 * len(geo_scales) * geo_dim`` (128) dims.
+"""
+from __future__ import annotations
+
+import hashlib
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from bopbench.core.camera import project
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.core.mesh import Mesh, vertex_normals
+
+from . import feature_records as rec
+from .backends.base import GeometricBackend, VisualBackend
+from .backends.pointcloud import estimate_normals, subsample_indices, voxel_support
+from .config import QueryConfig
+from .fusion import PCABasis, fit_pca, fused_features
+from .target_features import crop_square, image_to_crop, square_box
+
+
+@dataclass(frozen=True, eq=False)
+class QueryFeatures:
+    """The fused feature point cloud ``F_Q`` of one object model (model frame, mm).
+
+    Attributes:
+        obj_id, diameter (mm).
+        points: (N, 3) float32 mm; normals: (N, 3) float32 outward unit normals.
+        features: (N, D) float32 unit fused descriptors, D = 2 * n_scales * geo_dim.
+        vis_pca_mean (Dv,), vis_pca_components (n_scales * geo_dim, Dv): the visual PCA.
+        geo_pca_mean (n_scales, Dg), geo_pca_components (n_scales, geo_dim, Dg): per-scale PCA.
+        geo_radii_mm (n_scales,), geo_voxel_mm, normal_radius_mm: geometry parameters that the
+            targets reuse; crop_size: visual crop size of the views.
+        view_counts (N,) int32: views in which each kept point is visible.
+        n_raw: |P_Q^raw|; n_visible: points seen in >= V views (before subsampling);
+        n_views: views in which the object was rendered.
+        visual_backend, geometric_backend: backend names.
+        seconds (total), seconds_render, seconds_visual, seconds_geometric.
+    """
+
+    obj_id: int
+    diameter: float
+    points: np.ndarray
+    normals: np.ndarray
+    features: np.ndarray
+    vis_pca_mean: np.ndarray
+    vis_pca_components: np.ndarray
+    geo_pca_mean: np.ndarray
+    geo_pca_components: np.ndarray
+    geo_radii_mm: np.ndarray
+    geo_voxel_mm: float
+    normal_radius_mm: float
+    crop_size: int
+    view_counts: np.ndarray
+    n_raw: int
+    n_visible: int
+    n_views: int
+    visual_backend: str
+    geometric_backend: str
+    seconds: float
+    seconds_render: float
+    seconds_visual: float
+    seconds_geometric: float
+
+    @property
+    def pca_mean(self) -> np.ndarray:
+        return self.vis_pca_mean
+
+    @property
+    def pca_components(self) -> np.ndarray:
+        return self.vis_pca_components
+
+    @property
+    def vis_pca(self) -> PCABasis:
+        return PCABasis(self.vis_pca_mean, self.vis_pca_components)
+
+    @property
+    def geo_pcas(self) -> list[PCABasis]:
+        return [PCABasis(m, c) for m, c in zip(self.geo_pca_mean, self.geo_pca_components)]
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return rec.to_arrays(self)
+
+    @classmethod
+    def from_arrays(cls, d: dict) -> "QueryFeatures":
+        return rec.from_arrays(cls, d, "QueryFeatures")
+
+    def save(self, path: str | Path) -> Path:
+        """Write one uncompressed ``.npz`` (no pickle) at exactly ``path``."""
+        return rec.save_npz(self, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "QueryFeatures":
+        return rec.load_npz(cls, path)
+
+    def __eq__(self, other) -> bool:
+        return rec.records_equal(self, other)
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def viewpoints(subdivisions: int) -> np.ndarray:
+    """(V, 3) float64 unit viewing directions: icosphere vertices (162 for 2 subdivisions)."""
+    import trimesh
+
+    return np.asarray(trimesh.creation.icosphere(subdivisions=int(subdivisions), radius=1.0).vertices, dtype=np.float64)
+
+
+def look_at(centre: np.ndarray, direction: np.ndarray, distance: float) -> tuple[np.ndarray, np.ndarray]:
+    """Camera at ``centre + distance * direction`` looking at ``centre``: BOP (R, t), x_cam = R x + t."""
+    z = -np.asarray(direction, dtype=np.float64)
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 0.0, 1.0]) if abs(z[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
+    y = -(up - (up @ z) * z)
+    y /= np.linalg.norm(y)
+    x = np.cross(y, z)
+    R = np.stack([x, y, z])
+    cam = np.asarray(centre, dtype=np.float64) - distance * z
+    return R, -R @ cam
+
+
+def poisson_samples(mesh: Mesh, n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 3) float64 Poisson-disk surface samples (Open3D, seeded) and their (n, 3) outward normals."""
+    import open3d as o3d
+
+    faces = np.asarray(mesh.faces, dtype=np.int32).reshape(-1, 3)
+    if len(faces) == 0:
+        raise DataError("query_features: the model has no faces; Poisson-disk sampling needs a triangle mesh")
+    tm = o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(np.asarray(mesh.vertices, dtype=np.float64)), o3d.utility.Vector3iVector(faces)
+    )
+    tm.vertex_normals = o3d.utility.Vector3dVector(vertex_normals(mesh).astype(np.float64))
+    o3d.utility.random.seed(int(seed))
+    pc = tm.sample_points_poisson_disk(number_of_points=int(n), init_factor=5)
+    pts = np.asarray(pc.points, dtype=np.float64)
+    nrm = np.asarray(pc.normals, dtype=np.float64)
+    nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-12)
+    return pts, nrm
+
+
+def _mesh_key(mesh: Mesh) -> str:
+    h = hashlib.sha1(np.ascontiguousarray(mesh.vertices, dtype=np.float32).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int32).tobytes())
+    if mesh.vertex_colors is not None:
+        h.update(np.ascontiguousarray(mesh.vertex_colors, dtype=np.uint8).tobytes())
+    return "query:" + h.hexdigest()[:20]
+
+
+# ----------------------------------------------------------------------------- stage
+
+
+def query_features(
+    mesh: Mesh,
+    obj,
+    cfg: QueryConfig,
+    visual: VisualBackend,
+    geometric: GeometricBackend,
+    renderer,
+) -> QueryFeatures:
+    """Build ``F_Q`` for one object model (see the module docstring for the steps).
+
+    Args:
+        mesh: the model (mm, vertex colours used by the renderer).
+        obj: its ``ObjectInfo`` (``obj_id``, ``diameter`` mm).
+        cfg: QueryConfig. visual / geometric: feature backends.
+        renderer: a ``bopbench.core.renderer.Renderer`` of size ``cfg.image_size`` squared.
+
+    Raises:
+        ConfigError: renderer size or dimensions inconsistent with the config.
+        DataError: the model cannot be sampled or too few points are visible in >= V views.
+    """
+    t0 = time.perf_counter()
+    S = int(cfg.image_size)
+    if (renderer.width, renderer.height) != (S, S):
+        raise ConfigError(f"query.image_size: the renderer is {renderer.width}x{renderer.height}; expected {S}x{S}")
+    if cfg.view_weight not in ("cosine", "uniform"):
+        raise ConfigError(f"query.view_weight: unknown {cfg.view_weight!r}; known: cosine, uniform")
+    d = float(obj.diameter)
+    if not d > 0:
+        raise DataError(f"query_features: obj {obj.obj_id}: diameter must be > 0 mm; got {d}")
+    n_scales = len(cfg.geo_scales)
+    if n_scales == 0 or cfg.geo_dim <= 0:
+        raise ConfigError("query.geo_scales / query.geo_dim: need at least one scale and geo_dim > 0")
+
+    pts_raw, nrm_raw = poisson_samples(mesh, cfg.n_points_raw)
+    n_raw = len(pts_raw)
+
+    # ---- views: render, crop, encode, back-project
+    key = _mesh_key(mesh)
+    renderer.add_mesh(key, mesh)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    centre = (verts.min(0) + verts.max(0)) / 2.0
+    f = float(S)
+    K = np.array([[f, 0.0, (S - 1) / 2.0], [0.0, f, (S - 1) / 2.0], [0.0, 0.0, 1.0]])
+    dist = f * d / (cfg.object_fill * S)
+    tol = cfg.visibility_tol_rel * d
+    acc = np.zeros((n_raw, visual.dim), np.float64)
+    wsum = np.zeros(n_raw, np.float64)
+    counts = np.zeros(n_raw, np.int32)
+    t_render = t_visual = 0.0
+    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # crop, idx, xy, w
+    n_views = 0
+
+    def flush() -> None:
+        nonlocal t_visual
+        if not pending:
+            return
+        ta = time.perf_counter()
+        fmap = visual.dense_features(np.stack([p[0] for p in pending]))
+        feats = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [p[2] for p in pending])
+        for (_, idx, _, w), fv in zip(pending, feats):
+            acc[idx] += w[:, None] * fv
+            wsum[idx] += w
+            counts[idx] += 1
+        pending.clear()
+        t_visual += time.perf_counter() - ta
+
+    for direction in viewpoints(cfg.icosphere_subdivisions):
+        R, t = look_at(centre, direction, dist)
+        ta = time.perf_counter()
+        out = renderer.render([(key, R, t)], K, color=True, depth=True)
+        t_render += time.perf_counter() - ta
+        depth = out.depth
+        obj_mask = depth > 0
+        if not obj_mask.any():
+            continue
+        n_views += 1
+        pc = pts_raw @ R.T + t
+        uv = project(pc, K)
+        iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+        inb = (iu >= 0) & (iu < S) & (iv >= 0) & (iv < S) & (pc[:, 2] > 0)
+        zr = np.zeros(n_raw, np.float32)
+        zr[inb] = depth[iv[inb], iu[inb]]
+        vis = inb & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol)
+        idx = np.nonzero(vis)[0]
+        if len(idx) == 0:
+            continue
+        if cfg.view_weight == "cosine":
+            ray = pc[idx] / np.linalg.norm(pc[idx], axis=1, keepdims=True)
+            w = np.abs(np.einsum("ij,ij->i", nrm_raw[idx] @ R.T, ray))
+        else:
+            w = np.ones(len(idx))
+        box = square_box(obj_mask)
+        crop = crop_square(out.color, box, cfg.crop_size)
+        pending.append((crop, idx, image_to_crop(uv[idx], box, cfg.crop_size), w))
+        if len(pending) >= cfg.n_views_batch:
+            flush()
+    flush()
+
+    # ---- P_Q: points seen in >= V views
+    seen = np.nonzero((counts >= cfg.min_views) & (wsum > 0))[0]
+    n_visible = int(len(seen))
+    if n_visible < max(3, n_scales * cfg.geo_dim // 8):
+        raise DataError(
+            f"query_features: obj {obj.obj_id}: only {n_visible} of {n_raw} surface samples are visible in "
+            f">= {cfg.min_views} of {n_views} views (check the model's scale/units and query.visibility_tol_rel)"
+        )
+    keep = seen[subsample_indices(n_visible, cfg.n_points, seed=0)]
+    f_vis = (acc[keep] / wsum[keep, None]).astype(np.float32)
+
+    # ---- geometric descriptors from the voxelised raw cloud
+    tg = time.perf_counter()
+    voxel = cfg.geo_voxel_rel * d
+    normal_radius = cfg.normal_radius_rel * d
+    sup_idx = voxel_support(pts_raw, voxel)
+    support = pts_raw[sup_idx]
+    sup_n = estimate_normals(support, normal_radius, reference_normals=nrm_raw[sup_idx])
+    radii = np.asarray([s * d for s in cfg.geo_scales], dtype=np.float32)
+    f_geo = [geometric.describe(support, sup_n, pts_raw[keep], float(r)) for r in radii]
+    t_geo = time.perf_counter() - tg
+
+    # ---- PCA + fusion
+    vis_pca = fit_pca(f_vis, n_scales * cfg.geo_dim, what=f"{visual.name} visual features")
+    geo_pcas = [fit_pca(g, cfg.geo_dim, what=f"{geometric.name} descriptors") for g in f_geo]
+    feats = fused_features(f_vis, f_geo, vis_pca, geo_pcas)
+
+    return QueryFeatures(
+        obj_id=int(obj.obj_id),
+        diameter=d,
+        points=pts_raw[keep].astype(np.float32),
+        normals=nrm_raw[keep].astype(np.float32),
+        features=feats,
+        vis_pca_mean=vis_pca.mean,
+        vis_pca_components=vis_pca.components,
+        geo_pca_mean=np.stack([p.mean for p in geo_pcas]),
+        geo_pca_components=np.stack([p.components for p in geo_pcas]),
+        geo_radii_mm=radii,
+        geo_voxel_mm=float(voxel),
+        normal_radius_mm=float(normal_radius),
+        crop_size=int(cfg.crop_size),
+        view_counts=counts[keep].astype(np.int32),
+        n_raw=int(n_raw),
+        n_visible=n_visible,
+        n_views=int(n_views),
+        visual_backend=str(visual.name),
+        geometric_backend=str(geometric.name),
+        seconds=time.perf_counter() - t0,
+        seconds_render=t_render,
+        seconds_visual=t_visual,
+        seconds_geometric=t_geo,
+    )

@@ -1,0 +1,382 @@
+"""Tests of the synthetic dataset generator (bopbench.datasets.synth), on the tiny preset.
+
+The tiny dataset is generated once per module; every test reads it back from disk (mostly
+through bopbench.datasets.bop.BopDataset) and checks it against an independent computation:
+brute-force diameters, nearest-vertex distances under the listed symmetries, a fresh
+rendering of the GT poses, pixel counts of the written masks.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+from scipy.spatial.distance import cdist
+
+from bopbench.core.errors import ConfigError, DataError
+from bopbench.core.mesh import load_ply
+from bopbench.core.rle import mask_bbox, rle_to_mask
+from bopbench.datasets import synth, synth_models
+from bopbench.datasets.bop import BopDataset
+from bopbench.datasets.detections import read_detections
+
+SEED = 3
+
+
+@pytest.fixture(scope="module")
+def synth_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("synth_root")
+    synth.generate(root, seed=SEED, preset="tiny")
+    return root
+
+
+@pytest.fixture(scope="module")
+def ds(synth_root) -> BopDataset:
+    return BopDataset.open(synth_root, "synth")
+
+
+def _images(ds):
+    return [(s, i) for s in ds.scene_ids for i in ds.image_ids(s)]
+
+
+def _file_hashes(path: Path) -> dict[str, str]:
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file()}
+
+
+def _rotation(axis, angle):
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def _match(dets, ds, iou_min=0.5):
+    """{(scene, im, inst): best IoU} of detections with the right object over visible GT masks."""
+    found = {}
+    by_image = {}
+    for d in dets:
+        by_image.setdefault((d.scene_id, d.image_id), []).append(d)
+    for s, i in _images(ds):
+        for inst, g in enumerate(ds.gt(s, i)):
+            mv = ds.mask_visib(s, i, inst)
+            best = 0.0
+            for d in by_image.get((s, i), []):
+                if d.category_id != g.obj_id:
+                    continue
+                m = rle_to_mask(d.segmentation)
+                u = np.logical_or(m, mv).sum()
+                best = max(best, np.logical_and(m, mv).sum() / u if u else 0.0)
+            found[(s, i, inst)] = best >= iou_min
+    return found
+
+
+class TestLayout:
+    def test_files_and_counts(self, ds, synth_root):
+        path = synth_root / "synth"
+        for f in ("camera.json", "dataset_info.md", "test_targets_bop19.json", "test_targets_bop24.json",
+                  "models/models_info.json", "models_eval/models_info.json"):
+            assert (path / f).is_file(), f
+        preset = synth.PRESETS["tiny"]
+        assert ds.obj_ids == list(preset.obj_ids)
+        assert len(ds.scene_ids) == preset.n_scenes
+        assert all(len(ds.image_ids(s)) == preset.images_per_scene for s in ds.scene_ids)
+        cam = json.loads((path / "camera.json").read_text())
+        assert (cam["width"], cam["height"]) == (640, 480)
+        assert abs(cam["fx"] - 572) < 5 and abs(cam["cx"] - 320) < 10 and abs(cam["cy"] - 240) < 10
+        for name in synth.SEGMENTER_NAMES:
+            assert ds.default_detections(name) == synth.detections_path(path, name)
+
+    def test_several_instances_of_one_object(self, ds):
+        counts = [np.bincount([g.obj_id for g in ds.gt(s, 0)]).max() for s in ds.scene_ids]
+        assert max(counts) >= 3
+
+    def test_images_and_camera(self, ds):
+        s, i = _images(ds)[0]
+        rgb, depth = ds.rgb(s, i), ds.depth_mm(s, i)
+        assert rgb.shape == (480, 640, 3) and rgb.dtype == np.uint8
+        assert depth.shape == (480, 640)
+        cam = ds.camera(s, i)
+        assert cam.depth_scale == synth.DEPTH_SCALE
+        # the camera looks down at the table (z = 0 in the world) from 30-70 deg, 500-900 mm away
+        eye = -cam.R_w2c.T @ cam.t_w2c
+        assert 0 < eye[2]
+        forward = cam.R_w2c.T @ np.array([0.0, 0.0, 1.0])
+        elevation = np.degrees(np.arcsin(-forward[2]))
+        assert 25 < elevation < 75
+        # objects sit on the table: every model's lowest point is at z ~ 0 in the world
+        for g in ds.gt(s, i):
+            v = ds.model(g.obj_id).vertices.astype(np.float64)
+            R_m2w = cam.R_w2c.T @ g.R
+            t_m2w = cam.R_w2c.T @ (g.t - cam.t_w2c)
+            z = v @ R_m2w[2] + t_m2w[2]
+            assert abs(z.min()) < 1.0
+
+    def test_bad_arguments(self, tmp_path):
+        with pytest.raises(ConfigError, match="preset"):
+            synth.generate(tmp_path, preset="huge")
+        with pytest.raises(ConfigError, match="seed"):
+            synth.generate(tmp_path, seed=-1)
+        (tmp_path / "synth").mkdir()
+        (tmp_path / "synth" / "precious.txt").write_text("not ours")
+        with pytest.raises(DataError, match="not a bopbench synthetic dataset"):
+            synth.generate(tmp_path)
+        assert (tmp_path / "synth" / "precious.txt").is_file()
+
+
+class TestModels:
+    def test_diameter_and_bbox(self, ds):
+        for folder, infos in (("models", ds.models_info), ("models_eval", ds.objects)):
+            for oid, info in infos.items():
+                v = ds._load_model(folder, oid).vertices.astype(np.float64)
+                # naive reference: all vertex pairs
+                d = max(cdist(v[k:k + 3000], v, "sqeuclidean").max() for k in range(0, len(v), 3000))
+                assert info.diameter == pytest.approx(np.sqrt(d), abs=1e-3)
+                assert np.allclose(info.min_xyz, v.min(0), atol=1e-3)
+                assert np.allclose(info.size_xyz, v.max(0) - v.min(0), atol=1e-3)
+                assert 40 <= info.diameter <= 200 * np.sqrt(3)
+
+    def test_ply_has_colors_and_normals(self, ds):
+        for oid in ds.obj_ids:
+            m = ds.model(oid)
+            assert m.vertex_colors is not None and m.normals is not None
+            assert len(m.vertices) > 2000  # finely tessellated
+            n = np.linalg.norm(m.normals, axis=1)
+            assert np.allclose(n, 1.0, atol=1e-3)
+        textured = ds.model(1).vertex_colors.astype(float)
+        assert textured.std(0).mean() > 30  # rich texture
+        assert len(np.unique(ds.model(2).vertex_colors, axis=0)) == 1  # uniform
+
+    def test_symmetry_kinds(self, ds):
+        kinds = {oid: (len(o.symmetries_discrete) > 0, len(o.symmetries_continuous) > 0)
+                 for oid, o in ds.objects.items()}
+        assert (False, False) in kinds.values()
+        assert (True, False) in kinds.values()
+        assert any(c for _, c in kinds.values())
+
+    @pytest.mark.parametrize("folder", ["models", "models_eval"])
+    def test_listed_symmetries_map_model_onto_itself(self, ds, folder):
+        checked = 0
+        for oid, info in ds.objects.items():
+            v = ds._load_model(folder, oid).vertices.astype(np.float64)
+            tree = cKDTree(v)
+            for S in info.symmetries_discrete:
+                dist, _ = tree.query(v @ S[:3, :3].T + S[:3, 3])
+                assert dist.max() < 1e-3, (oid, S)
+                checked += 1
+            step = synth_models.MODEL_STEP_MM if folder == "models" else synth_models.EVAL_STEP_MM
+            for sym in info.symmetries_continuous:
+                for angle in (0.37, 1.3, 2.9, 4.4):
+                    R = _rotation(sym["axis"], angle)
+                    off = np.asarray(sym["offset"], float)
+                    dist, _ = tree.query((v - off) @ R.T + off)
+                    assert dist.max() < 0.6 * step, (oid, angle)  # half an arc between samples
+                    checked += 1
+        assert checked >= 4
+
+    def test_a_non_symmetry_is_detected(self, ds):
+        # the check above can fail: a 90 deg turn of the box, or a flip of the L block, is no symmetry
+        for oid, R in ((2, _rotation((0, 0, 1), np.pi / 2)), (1, _rotation((1, 0, 0), np.pi))):
+            v = ds.model(oid).vertices.astype(np.float64)
+            dist, _ = cKDTree(v).query(v @ R.T)
+            assert dist.max() > 10.0
+
+    def test_catalogue_of_default_preset(self):
+        objs = [synth_models.CATALOGUE_BY_ID[i] for i in synth.PRESETS["default"].obj_ids]
+        assert len(objs) >= 8
+        assert sum(o.kind == "textured" for o in objs) >= 3 and sum(o.kind == "uniform" for o in objs) >= 3
+        assert any(o.symmetries_discrete and not o.symmetries_continuous for o in objs)
+        assert any(o.symmetries_discrete and o.symmetries_continuous for o in objs)
+        for o in objs:
+            m = synth_models.build_mesh(o, synth_models.EVAL_STEP_MM)
+            ext = np.ptp(m.vertices, axis=0)
+            assert 40 <= ext.max() <= 200, o.name
+            for S in o.symmetries_discrete:
+                dist, _ = cKDTree(m.vertices).query(m.vertices @ S[:3, :3].T)
+                assert dist.max() < 1e-3, o.name
+
+
+class TestGroundTruth:
+    def test_gt_info_matches_masks_and_depth(self, ds):
+        for s, i in _images(ds):
+            depth = ds.depth_mm(s, i)
+            for inst, (g, info) in enumerate(zip(ds.gt(s, i), ds.gt_info(s, i))):
+                m, mv = ds.mask(s, i, inst), ds.mask_visib(s, i, inst)
+                assert info.px_count_all == m.sum()
+                assert info.px_count_visib == mv.sum()
+                assert not np.any(mv & ~m)
+                assert info.px_count_valid == (mv & (depth > 0)).sum()
+                assert info.visib_fract == pytest.approx(mv.sum() / max(m.sum(), 1))
+                if mv.any():
+                    assert list(info.bbox_visib) == mask_bbox(mv)
+                assert list(info.bbox_obj) == mask_bbox(m)
+
+    def test_rerendering_gt_reproduces_masks(self, ds):
+        from bopbench.core.renderer import get_renderer
+
+        r = get_renderer(640, 480)
+        for oid in ds.obj_ids:
+            r.add_mesh(("test_synth", oid), ds.model(oid))
+        for s, i in _images(ds):
+            gts = ds.gt(s, i)
+            res = r.render([(("test_synth", g.obj_id), g.R, g.t) for g in gts], ds.camera(s, i).K,
+                           color=False, depth=False, masks=True)
+            for inst, info in enumerate(ds.gt_info(s, i)):
+                assert res.masks[inst].sum() == info.px_count_all
+                mv = ds.mask_visib(s, i, inst)
+                mine = res.visib_label == inst
+                union = np.logical_or(mine, mv).sum()
+                if union:
+                    assert np.logical_and(mine, mv).sum() / union > 0.99
+
+    def test_occlusion_present(self, ds):
+        fr = [info.visib_fract for s, i in _images(ds) for info in ds.gt_info(s, i)]
+        assert min(fr) < 0.8 and max(fr) == pytest.approx(1.0)
+
+    def test_targets(self, ds):
+        t19 = ds.targets_bop19()
+        assert t19
+        keys = set()
+        for t in t19:
+            n = sum(1 for g, info in zip(ds.gt(t.scene_id, t.im_id), ds.gt_info(t.scene_id, t.im_id))
+                    if g.obj_id == t.obj_id and info.visib_fract >= 0.1)
+            assert t.inst_count == n >= 1
+            keys.add((t.scene_id, t.im_id, t.obj_id))
+        for s, i in _images(ds):  # and every well-visible object is a target
+            for g, info in zip(ds.gt(s, i), ds.gt_info(s, i)):
+                if info.visib_fract >= 0.1:
+                    assert (s, i, g.obj_id) in keys
+        assert {(t.scene_id, t.im_id) for t in ds.targets_bop24()} == set(_images(ds))
+
+    def test_depth_noise_and_holes(self, ds):
+        """Depth residuals against a clean rendering follow sigma = 1.5e-6 z^2; holes exist."""
+        from bopbench.core.renderer import get_renderer
+
+        r = get_renderer(640, 480)
+        for oid in ds.obj_ids:
+            r.add_mesh(("test_synth", oid), ds.model(oid))
+        z_all, res_all, hole_frac = [], [], []
+        for s, i in _images(ds)[:3]:
+            gts = ds.gt(s, i)
+            clean = r.render([(("test_synth", g.obj_id), g.R, g.t) for g in gts], ds.camera(s, i).K,
+                             color=False, depth=True).depth
+            depth = ds.depth_mm(s, i)
+            on = clean > 0
+            hole_frac.append(np.mean(depth[on] == 0))
+            ok = on & (depth > 0)
+            # away from depth edges (where a neighbour differs a lot) the residual is sensor noise
+            from scipy.ndimage import maximum_filter, minimum_filter
+            flat = (maximum_filter(clean, 5) - minimum_filter(clean, 5)) < 5.0
+            sel = ok & flat
+            z_all.append(clean[sel])
+            res_all.append(depth[sel] - clean[sel])
+        z, res = np.concatenate(z_all), np.concatenate(res_all)
+        ratio = np.std(res / (1.5e-6 * z ** 2))
+        assert 0.7 < ratio < 1.4
+        assert abs(np.mean(res)) < 0.3
+        assert 0.005 < np.mean(hole_frac) < 0.4
+        raw = ds.depth_raw(*_images(ds)[0])
+        assert raw.dtype == np.uint16
+
+
+class TestDetections:
+    def test_files_read_back_and_times(self, ds):
+        for name in synth.SEGMENTER_NAMES:
+            dets = read_detections(ds.default_detections(name))
+            assert dets, name
+            times = {}
+            for d in dets:
+                assert 0.1 <= d.time <= 0.5
+                times.setdefault((d.scene_id, d.image_id), set()).add(d.time)
+                assert list(d.bbox) == mask_bbox(rle_to_mask(d.segmentation))
+            assert all(len(v) == 1 for v in times.values())
+
+    def test_oracle_masks_equal_mask_visib(self, ds):
+        dets = read_detections(ds.default_detections("oracle"))
+        by_image = {}
+        for d in dets:
+            by_image.setdefault((d.scene_id, d.image_id), []).append(d)
+        n = 0
+        for s, i in _images(ds):
+            visible = [(inst, g) for inst, g in enumerate(ds.gt(s, i)) if ds.gt_info(s, i)[inst].px_count_visib]
+            got = by_image.get((s, i), [])
+            assert len(got) == len(visible)
+            for d, (inst, g) in zip(got, visible):
+                assert d.category_id == g.obj_id and d.score == 1.0
+                assert np.array_equal(rle_to_mask(d.segmentation), ds.mask_visib(s, i, inst))
+                n += 1
+        assert n > 0
+
+    def test_union_of_tight_and_bloated_recovers_misses(self, ds):
+        tight = _match(read_detections(ds.default_detections("tight")), ds)
+        bloated = _match(read_detections(ds.default_detections("bloated")), ds)
+        only_bloated = sum(1 for k in tight if bloated[k] and not tight[k])
+        only_tight = sum(1 for k in tight if tight[k] and not bloated[k])
+        n_t, n_b = sum(tight.values()), sum(bloated.values())
+        n_union = sum(tight[k] or bloated[k] for k in tight)
+        assert only_bloated >= 1 and only_tight >= 1, (only_tight, only_bloated)
+        assert n_union == n_t + only_bloated == n_b + only_tight
+        assert n_union > max(n_t, n_b)
+
+    def test_error_profiles(self, ds):
+        tight = read_detections(ds.default_detections("tight"))
+        bloated = read_detections(ds.default_detections("bloated"))
+        noisy = read_detections(ds.default_detections("noisy"))
+        oracle = read_detections(ds.default_detections("oracle"))
+        area = lambda dets: np.mean([rle_to_mask(d.segmentation).sum() for d in dets])  # noqa: E731
+        assert len(tight) < len(oracle) and len(bloated) < len(oracle)
+        assert area(tight) < area(oracle) < area(bloated) or area(tight) < area(bloated)
+        assert len(noisy) > len(oracle)  # false positives
+        # noisy: some wrong detection outranks some right one
+        found = _match(noisy, ds)
+        assert sum(found.values()) > 0
+        scores_right, scores_wrong = [], []
+        for d in noisy:
+            m = rle_to_mask(d.segmentation)
+            ok = False
+            for inst, g in enumerate(ds.gt(d.scene_id, d.image_id)):
+                mv = ds.mask_visib(d.scene_id, d.image_id, inst)
+                u = np.logical_or(m, mv).sum()
+                if g.obj_id == d.category_id and u and np.logical_and(m, mv).sum() / u >= 0.5:
+                    ok = True
+            (scores_right if ok else scores_wrong).append(d.score)
+        assert scores_wrong and max(scores_wrong) > min(scores_right)
+        # tight is calibrated: its scores rank its detections by quality
+        ious, scores = [], []
+        for d in tight:
+            m = rle_to_mask(d.segmentation)
+            best = 0.0
+            for inst, g in enumerate(ds.gt(d.scene_id, d.image_id)):
+                mv = ds.mask_visib(d.scene_id, d.image_id, inst)
+                best = max(best, np.logical_and(m, mv).sum() / np.logical_or(m, mv).sum())
+            ious.append(best)
+            scores.append(d.score)
+        assert np.corrcoef(ious, scores)[0, 1] > 0.5
+
+
+def test_deterministic_bytes(synth_root, tmp_path):
+    again = synth.generate(tmp_path, seed=SEED, preset="tiny")
+    first = _file_hashes(synth_root / "synth")
+    assert _file_hashes(again) == first
+    assert len(first) > 50
+    other = synth.generate(tmp_path / "other", seed=SEED + 1, preset="tiny")
+    h = _file_hashes(other)
+    assert h["models/obj_000001.ply"] == first["models/obj_000001.ply"]  # models do not depend on the seed
+    assert h["test/000001/rgb/000000.png"] != first["test/000001/rgb/000000.png"]
+
+
+@pytest.mark.slow
+def test_default_preset(tmp_path):
+    import time
+
+    t0 = time.perf_counter()
+    path = synth.generate(tmp_path, seed=0, preset="default")
+    elapsed = time.perf_counter() - t0
+    ds = BopDataset.open(tmp_path, "synth")
+    assert len(ds.obj_ids) >= 8
+    assert len(_images(ds)) >= 50
+    assert ds.targets_bop19()
+    assert (path / "dataset_info.md").is_file()
+    print(f"default preset generated in {elapsed:.1f} s")

@@ -1,0 +1,47 @@
+"""Shared fixtures of the pipeline tests: a hand-made mini BOP dataset and stand-in stages."""
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from toy_stages import ToyStages, make_mini_dataset  # noqa: E402
+
+from bopbench.pipelines.config import build_config  # noqa: E402
+from bopbench.pipelines.run import RunOptions  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def mini_root(tmp_path_factory) -> Path:
+    return make_mini_dataset(tmp_path_factory.mktemp("bop"))
+
+
+@pytest.fixture
+def toy_opts(mini_root, tmp_path):
+    """RunOptions on the mini dataset with the stand-in stages, a fresh cache, no eval/tracking."""
+    def make(**kw):
+        base = dict(dataset="mini", bop_root=mini_root, ensembles=[("sa",)], cfg=build_config(),
+                    out_dir=tmp_path / "out", cache_dir=tmp_path / "cache", stages=ToyStages(),
+                    evaluate=False, track=False, progress=False)
+        base.update(kw)
+        return RunOptions(**base)
+    return make
+
+
+@pytest.fixture(scope="session")
+def synth_root(tmp_path_factory) -> Path:
+    """The tiny synthetic BOP dataset (real data for the real stages), generated once."""
+    from bopbench.datasets.synth import generate
+
+    root = tmp_path_factory.mktemp("synth")
+    generate(root, seed=0, preset="tiny")
+    return root
+
+
+# A reduced FreeZeV2 for fast tests with the real stages.
+FAST = ["matching.ransac_iterations=500", "query.n_points=800", "query.icosphere_subdivisions=1",
+        "query.min_views=4", "target.n_dense_points=800"]

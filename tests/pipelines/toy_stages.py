@@ -1,0 +1,135 @@
+"""Stand-in stage functions and a hand-made mini BOP dataset for the pipeline machinery tests.
+
+The stand-ins compute real (if crude) results from their real inputs, so cache keys, node
+dependencies and outputs are exercised honestly: the target "feature" is the mean 3D point of
+the masked depth, the coarse pose puts the model centroid there (shifted by 1/k mm), the
+refinement scales the score by alpha, NMS keeps the best ``inst_count``.
+"""
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bopbench.core.camera import depth_to_points
+from bopbench.core.errors import DataError
+from bopbench.core.mesh import Mesh, save_ply
+from bopbench.core.rle import mask_to_rle, rle_to_mask
+from bopbench.datasets import writer
+from bopbench.datasets.detections import write_detections
+from bopbench.datasets.types import CameraParams, Detection, GTInstance, ObjectInfo, Target
+from bopbench.pipelines.nodes import StageSet
+
+H, W = 48, 64
+K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
+
+
+class Arr:
+    """A stand-in stage result: a dict of arrays with the to_arrays contract."""
+
+    def __init__(self, d):
+        self.d = {k: np.asarray(v) for k, v in d.items()}
+
+    def to_arrays(self):
+        return dict(self.d)
+
+
+class ToyStages(StageSet):
+    """Stand-ins for the FreeZeV2 stages; ``TOY_SLEEP`` (s) slows each online node down."""
+
+    def _sleep(self):
+        s = float(os.environ.get("TOY_SLEEP", "0"))
+        if s:
+            time.sleep(s)
+
+    def query_features(self, mesh, obj, cfg):
+        v = np.asarray(mesh.vertices, float)
+        return Arr({"centroid": v.mean(0), "n": np.array(cfg.query.n_points)})
+
+    def query_from_arrays(self, d):
+        return Arr(d)
+
+    def target_features(self, rgb, depth_mm, K_, candidate, query, cfg):
+        self._sleep()
+        mask = rle_to_mask(candidate.mask_rle)
+        pts, _ = depth_to_points(depth_mm, K_, mask=mask & (depth_mm > 0))
+        if len(pts) == 0:
+            raise DataError(f"candidate of obj {candidate.obj_id}: no valid depth inside the mask")
+        return Arr({"mean": pts.mean(0), "score": np.array(candidate.score), "grid": np.array(cfg.target.grid_size)})
+
+    def target_from_arrays(self, d):
+        return Arr(d)
+
+    def coarse_pose(self, target, query, cfg, seed):
+        self._sleep()
+        t = target.d["mean"] - query.d["centroid"] + 1.0 / cfg.matching.k
+        return Arr({"t": t, "score": target.d["score"] / cfg.matching.k})
+
+    def coarse_from_arrays(self, d):
+        return Arr(d)
+
+    def refined_pose(self, coarse, target, query, cfg, candidate=None):
+        self._sleep()
+        return Arr({"R": np.eye(3), "t": coarse.d["t"], "score": coarse.d["score"] * cfg.refinement.alpha})
+
+    def refined_from_arrays(self, d):
+        return Arr(d)
+
+    def final_poses(self, refined, inst_count, cfg, task):
+        self._sleep()
+        out = sorted(refined, key=lambda r: -float(r.d["score"]))
+        return out[: inst_count or len(out)]
+
+    def pose_of(self, r):
+        return r.d["R"], r.d["t"], float(r.d["score"])
+
+
+def _box(size: float) -> Mesh:
+    c = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], np.float32) * size / 2
+    f = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                  [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]], np.int32)
+    return Mesh(vertices=c, faces=f, vertex_colors=None, normals=None)
+
+
+def make_mini_dataset(root: Path, n_images: int = 6, name: str = "mini") -> Path:
+    """Write ``root/name``: 2 box objects, 1 scene, ``n_images`` images, segmenters ``sa``, ``sb``.
+
+    Image 0 has an all-zero depth map (every candidate fails: the image fails). Segmenter
+    ``sb`` reports only image 1 (so adding it to an ensemble affects that image only).
+    """
+    ds = root / name
+    for folder in ("models", "models_eval"):
+        infos = {}
+        for obj_id, size in ((1, 40.0), (2, 60.0)):
+            save_ply(ds / folder / f"obj_{obj_id:06d}.ply", _box(size))
+            infos[obj_id] = ObjectInfo(obj_id, float(size * np.sqrt(3)), np.full(3, -size / 2), np.full(3, size))
+        writer.write_models_info(ds / folder / "models_info.json", infos)
+    writer.write_camera_json(ds / "camera.json", K, W, H, 1.0)
+    sc = ds / "test" / "000001"
+    cams, gts, targets, dets_a, dets_b = {}, {}, [], [], []
+    rng = np.random.default_rng(0)
+    for im in range(n_images):
+        depth = np.full((H, W), 700.0 + 10 * im, np.float32)
+        if im == 0:
+            depth[:] = 0
+        writer.write_depth_png(sc / "depth" / f"{im:06d}.png", depth, 1.0)
+        writer.write_rgb(sc / "rgb" / f"{im:06d}.png", rng.integers(0, 255, (H, W, 3), dtype=np.uint8))
+        cams[im] = CameraParams(K=K, depth_scale=1.0, width=W, height=H)
+        gts[im] = [GTInstance(1, np.eye(3), np.array([0.0, 0, 700 + 10 * im]), 0),
+                   GTInstance(2, np.eye(3), np.array([20.0, 0, 700 + 10 * im]), 1)]
+        targets += [Target(1, im, 1, 1), Target(1, im, 2, 1)]
+        for obj_id, x0 in ((1, 5), (2, 30)):
+            m = np.zeros((H, W), bool)
+            m[10:30, x0:x0 + 20 + im] = True
+            for j in range(2):  # two masks per object
+                dets_a.append(Detection(1, im, obj_id, 0.9 - 0.2 * j, (x0, 10, 20, 20), mask_to_rle(m), 0.05))
+            if im == 1:
+                dets_b.append(Detection(1, im, obj_id, 0.7, (x0, 12, 18, 18), mask_to_rle(np.roll(m, 2, 0)), 0.08))
+    writer.write_scene_camera(sc / "scene_camera.json", cams)
+    writer.write_scene_gt(sc / "scene_gt.json", gts)
+    writer.write_targets(ds / "test_targets_bop19.json", targets)
+    write_detections(ds / "detections" / "sa" / f"sa_{name}-test.json", dets_a)
+    write_detections(ds / "detections" / "sb" / f"sb_{name}-test.json", dets_b)
+    return root

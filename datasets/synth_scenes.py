@@ -17,6 +17,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from scipy.spatial import ConvexHull
+
 from bopbench.core.mesh import Mesh
 from bopbench.core.rle import mask_bbox
 from bopbench.datasets.synth_models import SynthObject, _grid_faces, _value_noise
@@ -29,6 +31,14 @@ FX, FY, CX, CY = 572.4114, 573.5704, 325.2611, 242.0490
 ELEVATION_DEG = (30.0, 70.0)
 DISTANCE_MM = (500.0, 900.0)
 ROLL_DEG = 8.0
+# Every object is seen whole: its projection stays this many px inside the image (BOP's
+# px_count_all and bbox_obj then need no rendering beyond the image border). A view that
+# breaks this is redrawn; after VIEW_REDRAWS redraws the last one backs off along its ray.
+VIEW_MARGIN_PX = 4
+VIEW_REDRAWS = 30
+VIEW_BACKOFF = 1.08
+# Margin (px) around an instance's projected vertex box when grouping silhouette passes.
+SILHOUETTE_BOX_MARGIN_PX = 3
 # Axial depth noise: sigma(z) = DEPTH_NOISE_COEF * z^2 (mm, z in mm): 0.73 mm at 700 mm.
 DEPTH_NOISE_COEF = 1.5e-6
 # Sensor working range (mm); depth outside is missing (0).
@@ -65,6 +75,7 @@ class Placement:
     obj_id: int
     R_m2w: np.ndarray  # (3, 3)
     t_m2w: np.ndarray  # (3,) mm
+    hull_world: np.ndarray  # (P, 3) mm, the model's convex-hull vertices in the world frame
 
 
 @dataclass(frozen=True)
@@ -126,6 +137,7 @@ def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int,
         R_rest = obj.rest_rotations[int(rng.choice(len(w), p=w / w.sum()))]
         R = _rot_z(rng.uniform(0, 2 * np.pi)) @ R_rest
         vw = v @ R.T
+        hull3 = vw[ConvexHull(vw).vertices]
         hull = cv2.convexHull(np.round(vw[:, :2] / LAYOUT_CELL_MM).astype(np.int32))
         g = int(np.ceil(LAYOUT_GAP_MM / LAYOUT_CELL_MM))
         grown_occ = cv2.dilate(occ, np.ones((2 * g + 1, 2 * g + 1), np.uint8))
@@ -149,7 +161,7 @@ def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int,
         p, foot = best
         occ |= foot
         t = np.array([p[0], p[1], -vw[:, 2].min() + LIFT_MM])
-        placements[i] = Placement(obj.obj_id, R, t)
+        placements[i] = Placement(obj.obj_id, R, t, hull3 + t)
     return [placements[i] for i in range(len(obj_ids))]
 
 
@@ -166,21 +178,50 @@ def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> tuple
     return R_w2c, -R_w2c @ eye
 
 
+def project_world(pts_world: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray) -> np.ndarray:
+    """(P, 2) pixel coordinates (OpenCV) of world points (P, 3) mm seen by the synthetic camera."""
+    pc = pts_world @ R_w2c.T + t_w2c
+    uv = pc[:, :2] / pc[:, 2:3]
+    return uv * np.array([FX, FY]) + np.array([CX, CY])
+
+
+def _sees_all(placements: list[Placement], R_w2c: np.ndarray, t_w2c: np.ndarray) -> bool:
+    """True if every instance lies in front of the camera and projects VIEW_MARGIN_PX inside the image."""
+    pts = np.concatenate([p.hull_world for p in placements])
+    if np.any(pts @ R_w2c[2] + t_w2c[2] <= DEPTH_RANGE_MM[0]):
+        return False
+    uv = project_world(pts, R_w2c, t_w2c)
+    m = VIEW_MARGIN_PX
+    return bool(np.all((uv >= m) & (uv <= np.array([WIDTH - 1 - m, HEIGHT - 1 - m]))))
+
+
 def sample_views(rng: np.random.Generator, n: int, placements: list[Placement]) -> list[View]:
     """``n`` cameras around the clutter: azimuths spread over the circle (jittered), elevation
     in ELEVATION_DEG, distance in DISTANCE_MM, aimed near the objects' centroid, with varied
-    lighting (direction, intensity, ambient) and white balance."""
+    lighting (direction, intensity, ambient) and white balance. Every instance is in the
+    image whole (a view that cuts one is redrawn, then backed off along its ray)."""
     centre = np.mean([p.t_m2w for p in placements], axis=0)
     centre[2] = 20.0
     az0 = rng.uniform(0, 2 * np.pi)
     views = []
     for k in range(n):
-        az = az0 + 2 * np.pi * k / n + rng.uniform(-0.4, 0.4)
-        el = np.radians(rng.uniform(*ELEVATION_DEG))
-        d = rng.uniform(*DISTANCE_MM)
-        eye = centre + d * np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
-        target = centre + np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), 0.0])
-        R, t = look_at(eye, target, np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG)))
+        for attempt in range(VIEW_REDRAWS):
+            az = az0 + 2 * np.pi * k / n + rng.uniform(-0.4, 0.4)
+            el = np.radians(rng.uniform(*ELEVATION_DEG))
+            d = rng.uniform(*DISTANCE_MM)
+            ray = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            target = centre + np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), 0.0])
+            roll = np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG))
+            R, t = look_at(centre + d * ray, target, roll)
+            if _sees_all(placements, R, t):
+                break
+        for _ in range(100):
+            if _sees_all(placements, R, t):
+                break
+            d *= VIEW_BACKOFF
+            R, t = look_at(centre + d * ray, target, roll)
+        else:
+            raise RuntimeError("sample_views: no camera distance shows every object whole")
         light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0])  # from above-ish
         views.append(View(R, t, light / np.linalg.norm(light), float(rng.uniform(0.6, 1.4)),
                           float(rng.uniform(0.06, 0.15)), rng.uniform(0.9, 1.1, size=3)))
@@ -316,6 +357,51 @@ def _bbox_or_none(mask: np.ndarray) -> list[int]:
     return mask_bbox(mask) if mask.any() else [-1, -1, -1, -1]
 
 
+def _silhouettes(renderer, objects: list, hulls: list, view: View, K: np.ndarray) -> tuple[list, np.ndarray]:
+    """Unoccluded silhouettes (H, W) bool of every instance and the visible-instance label map
+    (H, W) int16 (-1 = none), exactly as ``Renderer.render(objects, K, masks=True)`` gives them
+    (one depth pass per instance, the nearest wins, ties to the lower index), but with fewer
+    passes: instances whose projected boxes (vertex hull + a margin) are disjoint share a pass,
+    since no fragment of one can fall inside the box of another.
+    """
+    boxes = []
+    for hull in hulls:
+        uv = project_world(hull, view.R_w2c, view.t_w2c)
+        lo = np.floor(uv.min(0)).astype(int) - SILHOUETTE_BOX_MARGIN_PX
+        hi = np.ceil(uv.max(0)).astype(int) + SILHOUETTE_BOX_MARGIN_PX + 1
+        boxes.append((max(lo[0], 0), max(lo[1], 0), min(hi[0], WIDTH), min(hi[1], HEIGHT)))
+
+    def disjoint(a, b):
+        return a[2] <= b[0] or b[2] <= a[0] or a[3] <= b[1] or b[3] <= a[1]
+
+    groups: list[list[int]] = []
+    for i, b in enumerate(boxes):  # greedy colouring of the box-overlap graph
+        for g in groups:
+            if all(disjoint(b, boxes[j]) for j in g):
+                g.append(i)
+                break
+        else:
+            groups.append([i])
+    depth_i: dict[int, np.ndarray] = {}
+    for g in groups:
+        d = renderer.render([objects[i] for i in g], K, color=False, depth=True).depth
+        for i in g:
+            x0, y0, x1, y1 = boxes[i]
+            di = np.zeros((HEIGHT, WIDTH), np.float32)
+            di[y0:y1, x0:x1] = d[y0:y1, x0:x1]
+            depth_i[i] = di
+    masks = []
+    label = np.full((HEIGHT, WIDTH), -1, dtype=np.int16)
+    best = np.full((HEIGHT, WIDTH), np.inf, dtype=np.float32)
+    for i in range(len(objects)):
+        m = depth_i[i] > 0
+        masks.append(m)
+        closer = m & (depth_i[i] < best)
+        best[closer] = depth_i[i][closer]
+        label[closer] = i
+    return masks, label
+
+
 def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray,
                 object_key, table_key, rng: np.random.Generator) -> RenderedView:
     """Render one image of a scene and derive its ground truth.
@@ -342,11 +428,8 @@ def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray
     # (the table lies below every object, so it never hides one from a camera above it)
     res = renderer.render(objects + [(table_key, view.R_w2c, view.t_w2c)], K, color=True, depth=True,
                           masks=False, bg_color=(0, 0, 0), **light)
-    sil = renderer.render(objects, K, color=False, depth=False, masks=True)
-    n = len(placements)
-    masks = [np.asarray(m, bool) for m in sil.masks]
-    label = np.asarray(sil.visib_label)
-    masks_visib = [label == i for i in range(n)]
+    masks, label = _silhouettes(renderer, objects, [p.hull_world for p in placements], view, K)
+    masks_visib = [label == i for i in range(len(placements))]
     rgb = noisy_rgb(res.color, view, rng)
     depth = noisy_depth(res.depth, res.color, rng)
     infos = []

@@ -4,12 +4,13 @@ Each segmenter turns the ground truth of one image (visible masks, visibility) i
 default detections (``Detection`` with an RLE segmentation, a score and a per-image time):
 
 - ``oracle``: every visible instance, mask = its visible GT mask, score 1.
-- ``tight``: eroded masks; misses small and heavily occluded instances and a random few;
-  scores well calibrated (they follow the mask's IoU with the truth).
+- ``tight``: eroded masks; misses small and heavily occluded instances, most instances of
+  one "weak" object, and a random few; scores well calibrated (they follow the mask's IoU
+  with the truth).
 - ``bloated``: dilated masks that bleed into neighbours, sometimes one mask over two
-  touching instances; misses one "blind" object (most of the time) and a random few that
-  ``tight`` finds (the same per-instance draw, the other end of it), so that the union of
-  ``tight`` and ``bloated`` recovers instances that either alone misses.
+  touching instances; misses most instances of one "blind" object (never tight's weak one)
+  and a random few that ``tight`` finds (the same per-instance draw, the other end of it),
+  so that the union of ``tight`` and ``bloated`` recovers instances that either alone misses.
 - ``noisy``: jittered masks, many false positives (right region with a wrong object, blobs on
   the background), and scores unrelated to quality, so a wrong mask can outrank a right one.
 
@@ -33,6 +34,7 @@ TIGHT_ERODE_PX = 3
 TIGHT_MIN_VISIB_FRACT = 0.45
 TIGHT_MIN_PX = 900
 TIGHT_RANDOM_MISS = 0.12
+TIGHT_WEAK_MISS = 0.6
 # bloated: dilation radius (px), probability of merging two touching instances, the draw above
 # which it misses an instance, and how often it misses its blind object.
 BLOATED_DILATE_PX = 6
@@ -87,8 +89,19 @@ def instance_draws(seed: int, truth: ImageTruth) -> np.ndarray:
 
 def blind_object(seed: int, all_obj_ids: tuple) -> int:
     """The object ``bloated`` mostly fails to see (chosen by the seed)."""
+    return _two_objects(seed, all_obj_ids)[0]
+
+
+def weak_object(seed: int, all_obj_ids: tuple) -> int | None:
+    """The object ``tight`` mostly fails to see (chosen by the seed; never bloated's blind one,
+    None for a one-object dataset)."""
+    return _two_objects(seed, all_obj_ids)[1]
+
+
+def _two_objects(seed: int, all_obj_ids: tuple) -> tuple[int, int | None]:
     ids = sorted(all_obj_ids)
-    return int(ids[np.random.default_rng([seed, 4242]).integers(len(ids))])
+    perm = np.random.default_rng([seed, 4242]).permutation(len(ids))
+    return int(ids[perm[0]]), (int(ids[perm[1]]) if len(ids) > 1 else None)
 
 
 def oracle(truth: ImageTruth, rng: np.random.Generator, seed: int) -> list[Detection]:
@@ -98,13 +111,16 @@ def oracle(truth: ImageTruth, rng: np.random.Generator, seed: int) -> list[Detec
 
 
 def tight(truth: ImageTruth, rng: np.random.Generator, seed: int) -> list[Detection]:
-    """Eroded masks; misses small / occluded instances; score ~ IoU with the truth."""
+    """Eroded masks; misses small / occluded instances and a weak object; score ~ IoU with the truth."""
     t = round(float(rng.uniform(*TIMES_S["tight"])), 4)
     draws = instance_draws(seed, truth)
+    weak = weak_object(seed, truth.all_obj_ids)
     out = []
     for o, m, vf, u in zip(truth.obj_ids, truth.masks_visib, truth.visib_fract, draws):
         n = int(m.sum())
-        if n < max(TIGHT_MIN_PX, MIN_DETECTABLE_PX) or vf < TIGHT_MIN_VISIB_FRACT or u < TIGHT_RANDOM_MISS:
+        miss_weak = o == weak and rng.random() < TIGHT_WEAK_MISS
+        if (n < max(TIGHT_MIN_PX, MIN_DETECTABLE_PX) or vf < TIGHT_MIN_VISIB_FRACT or u < TIGHT_RANDOM_MISS
+                or miss_weak):
             continue
         e = cv2.erode(m.astype(np.uint8), _disk(TIGHT_ERODE_PX)).astype(bool)
         if not e.any():

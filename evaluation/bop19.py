@@ -89,7 +89,7 @@ def bop19_jobs(tab, targets) -> tuple[list[ImageJob], dict, dict]:
 
 
 def evaluate_bop19(dataset, estimates, metrics=("vsd", "mssd", "mspd"), workers: int = 1,
-                   progress: bool = True, settings: EvalSettings | None = None) -> dict:
+                   progress: bool = True, settings: EvalSettings | None = None, images=None) -> dict:
     """BOP19 6D localization scores of ``estimates`` on ``dataset`` (a BopDataset).
 
     Args:
@@ -97,6 +97,8 @@ def evaluate_bop19(dataset, estimates, metrics=("vsd", "mssd", "mspd"), workers:
             ``read_results_table`` dict, or an :class:`~bopbench.evaluation.inputs.EstimateTable`.
         metrics: any of ``vsd``, ``mssd``, ``mspd`` (``mssd,mspd`` reads no depth image).
         workers: processes computing the errors (each with its own renderer).
+        images: optional ``[(scene_id, im_id)]`` restricting the targets to these images
+            (estimates of other images then count as ignored).
     Returns:
         JSON-serialisable dict: ``AR`` (mean over the evaluated metrics), ``AR_VSD``,
         ``AR_MSSD``, ``AR_MSPD`` (None when not evaluated), ``recalls`` {metric: [per threshold]},
@@ -112,6 +114,9 @@ def evaluate_bop19(dataset, estimates, metrics=("vsd", "mssd", "mspd"), workers:
     targets = dataset.targets_bop19()
     if not targets:
         raise DataError(f"{dataset.path / 'test_targets_bop19.json'}: no targets")
+    if images is not None:
+        wanted = {(int(s), int(i)) for s, i in images}
+        targets = [t for t in targets if (t.scene_id, t.im_id) in wanted]
     jobs, targets_org, counts = bop19_jobs(tab, targets)
     obj_ids = sorted({int(o) for j in jobs for o in j.est_obj})
     task = EvalTask(str(dataset.root), dataset.name, dataset.split, tuple(obj_ids), metrics, settings)

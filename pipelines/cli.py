@@ -96,13 +96,17 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("eval", help="evaluate a BOP results CSV",
                        description="Score a results CSV with the BOP metrics (BOP19 AR or BOP24 AP).")
-    p.add_argument("--dataset-root", type=Path, required=True, help="BOP_ROOT")
-    p.add_argument("--dataset", required=True)
-    p.add_argument("--results", type=Path, required=True, help="results CSV")
-    p.add_argument("--metrics", default="vsd,mssd,mspd")
-    p.add_argument("--task", choices=("localization", "detection"), default="localization")
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    p.add_argument("--dataset-root", type=Path, required=True, help="BOP_ROOT (the folder holding NAME/)")
+    p.add_argument("--dataset", required=True, help="dataset name, e.g. tless or synth")
+    p.add_argument("--split", default=None, help="split (default: the dataset's test split)")
+    p.add_argument("--results", type=Path, required=True, help="results CSV (scene_id,im_id,obj_id,score,R,t,time)")
+    p.add_argument("--metrics", default=None,
+                   help="comma-separated subset of vsd,mssd,mspd (default: all three for localization, "
+                        "mssd,mspd for detection); mssd,mspd needs no depth images")
+    p.add_argument("--task", choices=("localization", "detection"), default="localization",
+                   help="localization: BOP19 AR; detection: BOP24 AP")
+    p.add_argument("--workers", type=int, default=1, help="processes computing the pose errors")
+    p.add_argument("--json", action="store_true", help="print one JSON object on stdout (no progress bar)")
 
     p = sub.add_parser("bench", help="what `make bench` runs: the ensemble comparison table",
                        description="On the synthetic dataset (generated if absent): each simulated segmenter "
@@ -124,7 +128,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tracking-uri", default=None, help="default: $MLFLOW_TRACKING_URI or sqlite:///out/mlflow.db")
     p.add_argument("--out", type=Path, default=Path("out/report"))
     p.add_argument("--runs", default=None, help="parent run id or MLflow filter string")
-    p.add_argument("--dataset-root", type=Path, default=None, help="BOP_ROOT for the overlays")
+    p.add_argument("--dataset-root", type=Path, default=None,
+                   help="BOP_ROOT for the overlays (default: the run's dataset_root param)")
+    p.add_argument("--overlay-run", default=None, help="run id (or prefix / run name) for the overlays; default: best")
+    p.add_argument("--overlays", type=int, default=4, help="number of overlay images (0 = none)")
 
     sub.add_parser("presets", help="list the shipped config presets", description="List the config presets.")
     return ap
@@ -241,34 +248,25 @@ def cmd_bench(a) -> int:
 
 def cmd_eval(a) -> int:
     from bopbench.datasets.bop import BopDataset
-    from bopbench.datasets.results import read_results_csv
+    from bopbench.datasets.results import read_results_table
+    from bopbench.evaluation import evaluate, format_table
+    from bopbench.evaluation.inputs import estimate_table
+    from bopbench.evaluation.settings import check_metrics
 
-    metrics = tuple(m.strip().lower() for m in a.metrics.split(",") if m.strip())
-    ds = BopDataset.open(a.dataset_root, a.dataset)
-    est = read_results_csv(a.results, obj_ids=ds.obj_ids) if "obj_ids" in read_results_csv.__code__.co_varnames \
-        else read_results_csv(a.results)
-    from bopbench import evaluation as ev
-
-    if hasattr(ev, "evaluate"):
-        res = ev.evaluate(ds, est, metrics=metrics, task=a.task, workers=a.workers, progress=not a.json)
-    elif a.task == "localization":
-        from bopbench.evaluation.bop19 import evaluate_bop19
-
-        res = evaluate_bop19(ds, est, metrics=metrics, workers=a.workers, progress=not a.json)
-    else:
-        from bopbench.evaluation.bop24 import evaluate_bop24
-
-        res = evaluate_bop24(ds, est, metrics=metrics, workers=a.workers, progress=not a.json)
-    from bopbench.pipelines.run import _json_safe
-
+    if a.workers < 1:
+        raise ConfigError(f"--workers: expected >= 1, got {a.workers}")
+    metrics = check_metrics(a.metrics) if a.metrics is not None else None
+    ds = BopDataset.open(a.dataset_root, a.dataset, a.split)
+    est = estimate_table(read_results_table(a.results, obj_ids=ds.obj_ids), source=str(a.results))
+    res = evaluate(ds, est, metrics=metrics, task=a.task, workers=a.workers,
+                   progress=not a.json and sys.stderr.isatty())
+    res["results_file"] = str(a.results)
     if a.json:
+        from bopbench.pipelines.run import _json_safe
+
         print(json.dumps(_json_safe(res)))
-    elif hasattr(ev, "format_table"):
-        print(ev.format_table(res))
     else:
-        for k in ("AR", "AR_VSD", "AR_MSSD", "AR_MSPD", "AP", "AP_MSSD", "AP_MSPD", "mean_time"):
-            if k in res:
-                print(f"{k:>10}: {res[k]}")
+        print(format_table(res))
     return 0
 
 
@@ -298,7 +296,8 @@ def cmd_report(a) -> int:
     from bopbench.reports.build import build_report
 
     uri = a.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path('out/mlflow.db').resolve()}"
-    path = build_report(uri, a.experiment, a.runs, out_dir=a.out, dataset_root=a.dataset_root)
+    path = build_report(uri, a.experiment, a.runs, out_dir=a.out, dataset_root=a.dataset_root,
+                        overlay_run=a.overlay_run, n_overlays=a.overlays)
     print(f"wrote {path}")
     return 0
 

@@ -8,11 +8,14 @@ Three graphs run in turn on the same scheduler:
    ``candidates-<digest>`` entry (the digest of its content);
 2. **query caching**: one node per object (key from the model file's bytes, the object's
    models_info entry, ``cfg.query`` and the backend names);
-3. **online**: per image ``target_features → matching → refinement → nms``. Each key hashes
-   the config section the stage reads, the keys of its inputs (the image's candidates
-   digest, its rgb/depth/camera content, the query keys) and the seed. So adding a segmenter
-   changes only the images where it contributes candidates, and changing ``matching.k``
-   changes matching, refinement and NMS keys only.
+3. **online**: per candidate mask ``target_features → matching → refinement``, then per
+   image (and ensemble) ``nms``. Each key hashes the config section the stage reads, the
+   keys of its inputs (the image's rgb/depth/camera content, the candidate's content, its
+   object's query key) and the seed where the stage draws random numbers. So ensembles
+   that share a mask share its nodes (the union of segmenters a and b costs only its NMS
+   once a and b ran), adding a segmenter adds the nodes of its own masks and the NMS of the
+   images where it contributes, and changing ``matching.k`` changes matching, refinement and
+   NMS keys only.
 """
 from __future__ import annotations
 
@@ -114,42 +117,73 @@ def image_digest(ds, scene_id: int, im_id: int) -> str:
     return digest(parts)
 
 
+def candidate_digest(c) -> str:
+    """Content digest of one candidate mask: what its per-candidate nodes read of it."""
+    return digest({"obj_id": int(c.obj_id), "segmenter": str(c.segmenter), "score": float(c.score),
+                   "mask_rle": {"counts": c.mask_rle["counts"], "size": [int(x) for x in c.mask_rle["size"]]},
+                   "bbox": [float(x) for x in c.bbox], "det_index": int(getattr(c, "det_index", -1))})
+
+
+@dataclasses.dataclass(frozen=True)
+class CandidateKeys:
+    """The keys of one candidate's nodes. ``index`` is its position in the image's candidates
+    entry of the ensemble at hand (the node reads it from there); the keys do not depend on it."""
+
+    index: int
+    obj_id: int
+    digest: str
+    target_features: str
+    matching: str
+    refinement: str
+
+
 @dataclasses.dataclass(frozen=True)
 class ImageKeys:
     """The keys of one image's online nodes (for one ensemble)."""
 
     image: tuple
-    candidates: str
-    target_features: str
-    matching: str
-    refinement: str
+    candidates: str  # the image's candidates entry (the ensemble's union)
+    cands: tuple  # CandidateKeys, in the candidates entry's order
     nms: str
     query: tuple  # the query keys it reads
 
-    def online(self) -> dict[str, str]:
-        return {"target_features": self.target_features, "matching": self.matching,
-                "refinement": self.refinement, "nms": self.nms}
+    def online(self) -> dict[str, list[str]]:
+        """Stage → the keys of this image's nodes of that stage."""
+        return {"target_features": [c.target_features for c in self.cands],
+                "matching": [c.matching for c in self.cands],
+                "refinement": [c.refinement for c in self.cands], "nms": [self.nms]}
 
 
-def image_keys(cfg: MethodConfig, image: tuple, img_digest: str, cand_key: str,
+def image_keys(cfg: MethodConfig, image: tuple, img_digest: str, cand_key: str, candidates,
                query_keys: dict[int, str]) -> ImageKeys:
-    q = tuple(query_keys[o] for o in sorted(query_keys))
-    tf = key_for("target_features", cfg, [img_digest, cand_key, *q], cfg.seed)
-    m = key_for("matching", cfg, [tf, cand_key, *q], cfg.seed)
-    r = key_for("refinement", cfg, [m, tf, cand_key, *q], cfg.seed)
-    n = key_for("nms", cfg, [r, cand_key])
-    return ImageKeys(image, cand_key, tf, m, r, n, q)
+    """Keys of one image's nodes: per candidate ``target_features → matching → refinement``
+    (from the image's content, the candidate's content and its object's query key), then
+    ``nms`` (from the candidates entry and the refinement keys)."""
+    cks = []
+    for i, c in enumerate(candidates):
+        cd = candidate_digest(c)
+        q = query_keys[int(c.obj_id)]
+        tf = key_for("target_features", cfg, [img_digest, cd, q])
+        m = key_for("matching", cfg, [tf, q], cfg.seed)
+        r = key_for("refinement", cfg, [m, tf, q])
+        cks.append(CandidateKeys(i, int(c.obj_id), cd, tf, m, r))
+    n = key_for("nms", cfg, [cand_key, *[c.refinement for c in cks]])
+    return ImageKeys(image, cand_key, tuple(cks), n, tuple(query_keys[o] for o in sorted(query_keys)))
 
 
-def add_image_nodes(graph: dict, ctx: NodeContext, ik: ImageKeys, query_keys: dict[int, str],
-                    query_in_graph: bool = False) -> None:
-    """Add the four online nodes of one image to ``graph`` (shared keys dedupe)."""
-    qk = tuple(sorted((str(o), k) for o, k in query_keys.items()))
-    qdeps = list(ik.query) if query_in_graph else []
+def add_image_nodes(graph: dict, ctx: NodeContext, ik: ImageKeys, query_keys: dict[int, str]) -> None:
+    """Add one image's nodes to ``graph`` (a candidate shared by several ensembles is one node)."""
     im = tuple(int(x) for x in ik.image)
-    refs = (("candidates", ik.candidates), ("target_features", ik.target_features), ("matching", ik.matching),
-            ("refinement", ik.refinement))
-    graph[ik.target_features] = (target_features_node, ctx, NodeSpec(ik.target_features, im, refs, qk), *qdeps)
-    graph[ik.matching] = (matching_node, ctx, NodeSpec(ik.matching, im, refs, qk), ik.target_features)
-    graph[ik.refinement] = (refinement_node, ctx, NodeSpec(ik.refinement, im, refs, qk), ik.matching)
-    graph[ik.nms] = (nms_node, ctx, NodeSpec(ik.nms, im, refs, qk), ik.refinement)
+    for c in ik.cands:
+        qk = ((str(c.obj_id), query_keys[c.obj_id]),)
+        refs = (("candidates", ik.candidates), ("candidate", c.digest), ("target_features", c.target_features),
+                ("matching", c.matching))
+        if c.target_features not in graph:
+            graph[c.target_features] = (target_features_node, ctx, NodeSpec(c.target_features, im, refs, qk, str(c.index)))
+        if c.matching not in graph:
+            graph[c.matching] = (matching_node, ctx, NodeSpec(c.matching, im, refs, qk, str(c.index)), c.target_features)
+        if c.refinement not in graph:
+            graph[c.refinement] = (refinement_node, ctx, NodeSpec(c.refinement, im, refs, qk, str(c.index)),
+                                   c.matching)
+    refs = (("candidates", ik.candidates),) + tuple((f"refinement:{c.index}", c.refinement) for c in ik.cands)
+    graph[ik.nms] = (nms_node, ctx, NodeSpec(ik.nms, im, refs), *[c.refinement for c in ik.cands])

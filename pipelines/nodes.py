@@ -2,7 +2,8 @@
 
 A node is called as ``node(ctx, spec, *upstream_meta)`` (:class:`NodeSpec`). It
 
-1. returns the stored metadata at once if ``key`` is already in the cache (``ran=False``);
+1. returns the stored metadata at once if ``key`` is already in the cache (``ran=False``,
+   ``cached=True``);
 2. returns a failed record without running if an upstream node failed;
 3. otherwise reads its inputs from the cache by key, calls the pure stage function from
    :class:`StageSet`, writes the value to the cache (npz, atomically, metadata last), and
@@ -11,18 +12,23 @@ A node is called as ``node(ctx, spec, *upstream_meta)`` (:class:`NodeSpec`). It
 Only the metadata travels through the scheduler: ``{"key", "stage", "unit", "ok",
 "reason", "ran", "seconds", ...}`` (a few hundred bytes), never the stage values.
 
-A failure inside one image (bad depth, empty mask, a backend error) becomes
-``ok=False`` with its ``reason``; failed nodes are not cached, so a rerun retries them.
-Per-candidate data errors (e.g. one empty mask) skip that candidate and are counted in
-the image's ``skipped`` field; the image fails only when an error is image-wide or every
-candidate failed.
+Units: ingestion per segmenter, query caching per object, target features / matching /
+refinement per candidate mask (keyed by the candidate's content, so ensembles that share a
+mask share its nodes), NMS per image and ensemble.
+
+Failures: a data error of one candidate (empty mask, no valid depth) is a cached result
+(``skipped`` = the reason; downstream nodes of that candidate skip too, at no cost); the
+image fails when every candidate was skipped (``image_failed``, cached: deterministic).
+Any other error (a backend error, a bug) becomes ``ok=False`` with its ``reason`` and fails
+the image; such nodes are not cached, so a rerun retries them.
 
 Per-process memo tables hold the objects that are expensive to build and immutable:
 opened datasets, feature backends, and query features (keyed by their content key, so they
-can never go stale).
+can never go stale), plus a small LRU of decoded images and candidate entries.
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import threading
 import time
@@ -59,6 +65,25 @@ def memo(key: tuple, build):
     value = build()
     with _memo_lock:
         return _memo.setdefault(key, value)
+
+
+_lru_lock = threading.Lock()
+_lru: "collections.OrderedDict[tuple, object]" = collections.OrderedDict()
+LRU_SIZE = 16
+
+
+def lru(key: tuple, build):
+    """A small per-process LRU of content-addressed values (candidates, decoded images)."""
+    with _lru_lock:
+        if key in _lru:
+            _lru.move_to_end(key)
+            return _lru[key]
+    value = build()
+    with _lru_lock:
+        _lru[key] = value
+        while len(_lru) > LRU_SIZE:
+            _lru.popitem(last=False)
+    return value
 
 
 @dataclasses.dataclass(frozen=True)
@@ -238,28 +263,11 @@ def _upstream_failure(key, stage, unit, deps) -> dict | None:
     return None
 
 
-def _prefixed(items: list[dict], prefix: str = "c") -> dict[str, np.ndarray]:
-    out: dict[str, np.ndarray] = {"n_items": np.array(len(items), dtype=np.int64)}
-    for i, d in enumerate(items):
-        for k, v in d.items():
-            out[f"{prefix}{i}.{k}"] = v
-    return out
-
-
-def _unprefixed(d: dict[str, np.ndarray], prefix: str = "c") -> list[dict]:
-    n = int(d["n_items"])
-    items: list[dict] = [{} for _ in range(n)]
-    for k, v in d.items():
-        head, dot, name = k.partition(".")
-        if not dot or not head.startswith(prefix) or not head[len(prefix):].isdigit():
-            continue
-        items[int(head[len(prefix):])][name] = v
-    return items
-
-
-def candidate_seed(seed: int, scene_id: int, im_id: int, index: int) -> int:
-    """Deterministic per-candidate RANSAC seed, independent of scheduling order."""
-    return int(np.random.SeedSequence([int(seed), int(scene_id), int(im_id), int(index)]).generate_state(1)[0])
+def candidate_seed(seed: int, candidate_digest: str) -> int:
+    """Deterministic per-candidate RANSAC seed: from the run seed and the candidate's content
+    digest, so that one candidate gets the same pose in every ensemble and scheduling order."""
+    words = [int(candidate_digest[i:i + 8], 16) for i in range(0, min(len(candidate_digest), 32), 8)]
+    return int(np.random.SeedSequence([int(seed), *words]).generate_state(1)[0])
 
 
 def _run(ctx: NodeContext, key: str, stage: str, unit, deps, body) -> dict:
@@ -268,6 +276,7 @@ def _run(ctx: NodeContext, key: str, stage: str, unit, deps, body) -> dict:
     if cache.has(key):
         meta = cache.meta(key)
         meta["ran"] = False
+        meta["cached"] = True
         return meta
     failed = _upstream_failure(key, stage, unit, deps)
     if failed is not None:
@@ -282,8 +291,10 @@ def _run(ctx: NodeContext, key: str, stage: str, unit, deps, body) -> dict:
         return _meta(key, stage, unit, ok=False, reason=_reason(exc), failed_stage=stage,
                      seconds=time.perf_counter() - t0, ran=True,
                      traceback=traceback.format_exc(limit=6)[-2000:])
+    if arrays is not None:
+        cache.put_arrays(key, arrays)  # the value write counts as the node's time
     meta = _meta(key, stage, unit, seconds=time.perf_counter() - t0, **extra)
-    cache.put(key, arrays, meta)
+    cache.put(key, None, meta)  # metadata last: the commit point
     meta["ran"] = True
     return meta
 
@@ -321,91 +332,110 @@ def load_query(ctx: NodeContext, key: str):
     return memo(("query", ctx.cache_root, key), lambda: ctx.stages.query_from_arrays(ctx.cache.arrays(key)))
 
 
+def load_candidates(ctx: NodeContext, key: str):
+    """One image's candidates by cache key (content-addressed: a small per-process LRU)."""
+    return lru(("candidates", ctx.cache_root, key),
+               lambda: ctx.stages.image_candidates_from_arrays(ctx.cache.arrays(key)))
+
+
+def load_image(ctx: NodeContext, scene_id: int, im_id: int):
+    """``(rgb, depth_mm, K)`` of one image (a small per-process LRU: candidates of one image
+    usually run one after the other)."""
+    def build():
+        ds = ctx.open_dataset()
+        return ds.rgb(scene_id, im_id), ds.depth_mm(scene_id, im_id), ds.camera(scene_id, im_id).K
+    return lru(("image", ctx.bop_root, ctx.dataset, ctx.split, int(scene_id), int(im_id)), build)
+
+
+def _skipped_upstream(key: str, stage: str, unit, deps) -> dict | None:
+    """A candidate skipped upstream (e.g. an empty mask) is skipped here too, at no cost."""
+    for d in deps:
+        if d.get("ok") and d.get("skipped"):
+            return _meta(key, stage, unit, skipped=d["skipped"], cand=d.get("cand"))
+    return None
+
+
 def target_features_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
-    """Target features of every candidate of one image; value = per-candidate arrays."""
+    """Target features of one candidate mask (``spec.arg`` = its index in the candidates entry).
+
+    A data error of this candidate alone (empty mask, no valid depth) is a result, not a
+    failure: the entry is cached with ``skipped`` = the reason and no value.
+    """
     scene_id, im_id = spec.unit
-    cand_key, query_keys = spec.ref("candidates"), spec.query_keys()
+    cand_key, index = spec.ref("candidates"), int(spec.arg)
+    unit = [int(scene_id), int(im_id)]
 
     def body():
-        ds = ctx.open_dataset()
-        cands = ctx.stages.image_candidates_from_arrays(ctx.cache.arrays(cand_key))
-        if not cands.candidates:
-            return _prefixed([]) | {"cand_index": np.zeros(0, np.int64)}, {"n_candidates": 0, "skipped": []}
-        rgb = ds.rgb(scene_id, im_id)
-        depth = ds.depth_mm(scene_id, im_id)
-        K = ds.camera(scene_id, im_id).K
-        items, kept, skipped = [], [], []
-        for i, c in enumerate(cands.candidates):
-            query = load_query(ctx, query_keys[str(c.obj_id)])
-            try:
-                tf = ctx.stages.target_features(rgb, depth, K, c, query, ctx.cfg)
-            except Exception as exc:
-                if not ctx.stages.is_candidate_error(exc):
-                    raise
-                skipped.append(f"candidate {i} (obj {c.obj_id}, {c.segmenter}): {_reason(exc)}")
-                continue
-            items.append(tf.to_arrays())
-            kept.append(i)
-        if not kept:
-            raise DataError(f"scene {scene_id} image {im_id}: all {len(cands.candidates)} candidates failed; "
-                            f"first: {skipped[0]}")
-        return (_prefixed(items) | {"cand_index": np.array(kept, np.int64)},
-                {"n_candidates": len(cands.candidates), "skipped": skipped})
-    return _run(ctx, spec.key, "target_features", [int(scene_id), int(im_id)], deps, body)
+        c = load_candidates(ctx, cand_key).candidates[index]
+        rgb, depth, K = load_image(ctx, scene_id, im_id)
+        query = load_query(ctx, spec.query_keys()[str(c.obj_id)])
+        cand = f"obj {c.obj_id}, {c.segmenter} #{c.det_index}"
+        try:
+            tf = ctx.stages.target_features(rgb, depth, K, c, query, ctx.cfg)
+        except Exception as exc:
+            if not ctx.stages.is_candidate_error(exc):
+                raise
+            return None, {"skipped": f"candidate ({cand}): {_reason(exc)}", "cand": cand}
+        return tf.to_arrays(), {"cand": cand}
+    return _run(ctx, spec.key, "target_features", unit, deps, body)
 
 
 def matching_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
-    """Coarse pose (feature matching + RANSAC) of every candidate of one image."""
+    """Coarse pose (feature matching + RANSAC) of one candidate."""
     scene_id, im_id = spec.unit
-    cand_key, tf_key, query_keys = spec.ref("candidates"), spec.ref("target_features"), spec.query_keys()
+    unit = [int(scene_id), int(im_id)]
+    skipped = _skipped_upstream(spec.key, "matching", unit, deps)
+    if skipped is not None:
+        return skipped
 
     def body():
-        cands = ctx.stages.image_candidates_from_arrays(ctx.cache.arrays(cand_key))
-        tf_d = ctx.cache.arrays(tf_key)
-        kept = [int(i) for i in tf_d["cand_index"]]
-        out = []
-        for i, tfa in zip(kept, _unprefixed(tf_d)):
-            c = cands.candidates[i]
-            tf = ctx.stages.target_from_arrays(tfa)
-            q = load_query(ctx, query_keys[str(c.obj_id)])
-            out.append(ctx.stages.coarse_pose(tf, q, ctx.cfg, candidate_seed(ctx.cfg.seed, scene_id, im_id, i)).to_arrays())
-        return _prefixed(out) | {"cand_index": np.array(kept, np.int64)}, {}
-    return _run(ctx, spec.key, "matching", [int(scene_id), int(im_id)], deps, body)
+        c = load_candidates(ctx, spec.ref("candidates")).candidates[int(spec.arg)]
+        tf = ctx.stages.target_from_arrays(ctx.cache.arrays(spec.ref("target_features")))
+        q = load_query(ctx, spec.query_keys()[str(c.obj_id)])
+        seed = candidate_seed(ctx.cfg.seed, spec.ref("candidate"))
+        return ctx.stages.coarse_pose(tf, q, ctx.cfg, seed).to_arrays(), {"seed": seed}
+    return _run(ctx, spec.key, "matching", unit, deps, body)
 
 
 def refinement_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
-    """ICP refinement and final score of every candidate of one image."""
+    """ICP refinement and final score of one candidate."""
     scene_id, im_id = spec.unit
-    cand_key, tf_key, match_key = spec.ref("candidates"), spec.ref("target_features"), spec.ref("matching")
-    query_keys = spec.query_keys()
+    unit = [int(scene_id), int(im_id)]
+    skipped = _skipped_upstream(spec.key, "refinement", unit, deps)
+    if skipped is not None:
+        return skipped
 
     def body():
-        cands = ctx.stages.image_candidates_from_arrays(ctx.cache.arrays(cand_key))
-        tf_d, m_d = ctx.cache.arrays(tf_key), ctx.cache.arrays(match_key)
-        kept = [int(i) for i in m_d["cand_index"]]
-        out = []
-        for i, tfa, ma in zip(kept, _unprefixed(tf_d), _unprefixed(m_d)):
-            c = cands.candidates[i]
-            q = load_query(ctx, query_keys[str(c.obj_id)])
-            r = ctx.stages.refined_pose(ctx.stages.coarse_from_arrays(ma), ctx.stages.target_from_arrays(tfa), q,
-                                        ctx.cfg, c)
-            out.append(r.to_arrays())
-        return _prefixed(out) | {"cand_index": np.array(kept, np.int64)}, {}
-    return _run(ctx, spec.key, "refinement", [int(scene_id), int(im_id)], deps, body)
+        c = load_candidates(ctx, spec.ref("candidates")).candidates[int(spec.arg)]
+        tf = ctx.stages.target_from_arrays(ctx.cache.arrays(spec.ref("target_features")))
+        coarse = ctx.stages.coarse_from_arrays(ctx.cache.arrays(spec.ref("matching")))
+        q = load_query(ctx, spec.query_keys()[str(c.obj_id)])
+        return ctx.stages.refined_pose(coarse, tf, q, ctx.cfg, c).to_arrays(), {}
+    return _run(ctx, spec.key, "refinement", unit, deps, body)
 
 
 def nms_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
-    """Final poses of one image: NMS per object; value = plain ``obj_id, score, R, t`` arrays."""
+    """Final poses of one image of one ensemble: NMS per object over its candidates' poses.
+
+    ``deps`` are the refinement metadata of the image's candidates (in the candidates
+    entry's order; ``spec.refs`` names their keys ``refinement:<index>``). Value = plain
+    ``obj_id, score, R, t`` arrays. When the image has candidates but every one was skipped,
+    the image fails (``image_failed`` = why); that outcome is deterministic and cached.
+    """
     scene_id, im_id = spec.unit
-    cand_key, ref_key = spec.ref("candidates"), spec.ref("refinement")
+    unit = [int(scene_id), int(im_id)]
+    cand_key = spec.ref("candidates")
 
     def body():
-        cands = ctx.stages.image_candidates_from_arrays(ctx.cache.arrays(cand_key))
-        r_d = ctx.cache.arrays(ref_key)
-        kept = [int(i) for i in r_d["cand_index"]]
+        cands = load_candidates(ctx, cand_key)
+        refs = [(int(name.split(":")[1]), k) for name, k in spec.refs if name.startswith("refinement:")]
         by_obj: dict[int, list] = {}
-        for i, ra in zip(kept, _unprefixed(r_d)):
-            by_obj.setdefault(cands.candidates[i].obj_id, []).append(ctx.stages.refined_from_arrays(ra))
+        skipped = []
+        for (i, k), d in zip(refs, deps):
+            if d.get("skipped"):
+                skipped.append(d["skipped"])
+                continue
+            by_obj.setdefault(cands.candidates[i].obj_id, []).append(ctx.stages.refined_from_arrays(ctx.cache.arrays(k)))
         obj_ids, scores, Rs, ts = [], [], [], []
         for obj_id in sorted(by_obj):
             n = cands.inst_count(obj_id)
@@ -421,5 +451,8 @@ def nms_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
             "R": np.array(Rs, np.float64).reshape(-1, 3, 3),
             "t": np.array(ts, np.float64).reshape(-1, 3),
         }
-        return arrays, {"n_poses": len(obj_ids)}
-    return _run(ctx, spec.key, "nms", [int(scene_id), int(im_id)], deps, body)
+        extra = {"n_poses": len(obj_ids), "n_candidates": len(refs), "skipped": skipped}
+        if refs and len(skipped) == len(refs):
+            extra["image_failed"] = f"all {len(refs)} candidates skipped; first: {skipped[0]}"
+        return arrays, extra
+    return _run(ctx, spec.key, "nms", unit, deps, body)

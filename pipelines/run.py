@@ -6,8 +6,8 @@
 2. ingestion graph (a node per segmenter) → per image and ensemble, the union of the
    candidates is stored as a content-addressed ``candidates-<digest>`` entry;
 3. query-caching graph (a node per object that has candidates);
-4. online graph (per image: target features → matching → refinement → NMS) for all
-   ensembles at once (nodes with the same key are shared);
+4. online graph (per candidate mask: target features → matching → refinement; per image
+   and ensemble: NMS) for all ensembles at once (nodes with the same key are shared);
 5. per ensemble: the BOP results CSV (``time`` = segmentation + pose seconds of the image)
    is written first, then the evaluation, then the MLflow child run (a tracking failure
    is reported and loses nothing).
@@ -251,6 +251,7 @@ def run_benchmark(opts: RunOptions) -> RunResult:
         # 2. candidates per (ensemble, image), content-addressed
         cand_keys: dict[tuple, dict[tuple[int, int], str]] = {}
         cand_objs: dict[str, set[int]] = {}
+        cand_lists: dict[str, tuple] = {}
         seg_times: dict[str, float] = {}
         for ens in opts.ensembles:
             cand_keys[ens] = {}
@@ -265,6 +266,7 @@ def run_benchmark(opts: RunOptions) -> RunResult:
                     cache.put(k, arrays, {"key": k, "stage": "candidates", "unit": list(im), "ok": True})
                 cand_keys[ens][im] = k
                 cand_objs[k] = {c.obj_id for c in u.candidates}
+                cand_lists[k] = u.candidates
                 seg_times[(ens, im)] = u.seg_time
 
         # 3. query caching
@@ -289,7 +291,7 @@ def run_benchmark(opts: RunOptions) -> RunResult:
                     img_keys[ens][im] = f"query_caching of obj {bad_q[0]} failed: {q_failed[bad_q[0]]}"
                     continue
                 qk = {o: q_keys[o] for o in objs}
-                ik = dag.image_keys(cfg, im, digests[im], ck, qk)
+                ik = dag.image_keys(cfg, im, digests[im], ck, cand_lists[ck], qk)
                 dag.add_image_nodes(graph, ctx, ik, qk)
                 img_keys[ens][im] = ik
         t0 = time.perf_counter()
@@ -330,19 +332,23 @@ def _collect(opts, ds, cache, ens, images, n_all, keys, ing_keys, q_keys, seg_ti
         if isinstance(ik, str):
             failed[im] = ik
             continue
-        ms = {s: metas[k] for s, k in ik.online().items()}
-        for s, m in ms.items():
-            stage_sec[s] += float(m.get("seconds", 0.0))
-            if m.get("ok"):
-                hits += 0 if m.get("ran") else 1
-                misses += 1 if m.get("ran") else 0
-        skipped += len(ms["target_features"].get("skipped", []) or [])
+        pose_time = 0.0
+        for s, ks in ik.online().items():
+            for k in ks:
+                m = metas[k]
+                stage_sec[s] += float(m.get("seconds", 0.0))
+                pose_time += float(m.get("seconds", 0.0))
+                hits += 1 if m.get("cached") else 0
+                misses += 1 if m.get("ran") and m.get("ok") else 0
+        skipped += sum(1 for k in ik.online()["target_features"] if metas[k].get("skipped"))
         used_q.update(int(o) for o, k in q_keys.items() if k in ik.query)
-        if not ms["nms"]["ok"]:
-            m = ms["nms"]
+        m = metas[ik.nms]
+        if not m["ok"]:
             failed[im] = f"{m.get('failed_stage', 'nms')}: {m.get('reason', '')}"
             continue
-        pose_time = sum(float(m.get("seconds", 0.0)) for m in ms.values())
+        if m.get("image_failed"):
+            failed[im] = m["image_failed"]
+            continue
         st = seg_times[(ens, im)]
         t_img = pose_time + (st if st >= 0 else 0.0)
         times[im] = t_img
@@ -350,14 +356,9 @@ def _collect(opts, ds, cache, ens, images, n_all, keys, ing_keys, q_keys, seg_ti
         for j in range(len(v["obj_id"])):
             estimates.append(Estimate(scene_id=im[0], im_id=im[1], obj_id=int(v["obj_id"][j]), score=float(v["score"][j]),
                                       R=v["R"][j], t=v["t"][j], time=t_img))
-    for s in ens:
-        m = metas[ing_keys[s]]
-        hits += 0 if m.get("ran") else 1
-        misses += 1 if m.get("ran") else 0
-    for o in used_q:
-        m = metas[q_keys[o]]
-        hits += 0 if m.get("ran") else 1
-        misses += 1 if m.get("ran") else 0
+    for m in [metas[ing_keys[s]] for s in ens] + [metas[q_keys[o]] for o in used_q]:
+        hits += 1 if m.get("cached") else 0
+        misses += 1 if m.get("ran") and m.get("ok") else 0
 
     csv_path = out / results_filename(cfg.name, ds.name, ds.split_type)
     write_results_csv(csv_path, estimates)

@@ -5,7 +5,9 @@ Nothing is fetched at view time: plotly.js is embedded in ``<head>`` once, every
 
 A small script at the end of the page (the self-test) records script errors
 (``window.onerror``, unhandled promise rejections, ``console.error``) and, once every figure
-has rendered, writes ``{"figures": n, "rendered": k, "scatter_points": m, "errors": [...]}``
+has rendered, writes ``{"figures": n, "rendered": k, "scatter_points": m, "errors": [...], "requests": [...]}``
+(``requests``: every resource fetched besides the page itself and ``data:`` URIs: the page is
+self-contained when it is empty, so it can be moved or mailed alone)
 as JSON into ``<pre id="bopbench-selftest">``; the browser test reads it from the DOM.
 """
 from __future__ import annotations
@@ -70,6 +72,22 @@ window.addEventListener('unhandledrejection', function (e) {
 
 SELFTEST_JS = """
 (function () {
+  function external() {  // every resource loaded besides the page itself and data: URIs
+    var inline = /^(data|blob|about|javascript):/, out = [];
+    (performance.getEntriesByType('resource') || []).forEach(function (e) {  // http(s) fetches
+      if (!inline.test(e.name)) out.push(e.name);
+    });
+    document.querySelectorAll('img, script, iframe, embed, source, video, audio, link, image, use')
+      .forEach(function (el) {  // elements that load (file: URLs have no resource timing)
+        ['src', 'href', 'xlink:href'].forEach(function (a) {
+          var v = el.getAttribute(a);
+          if (!v || v.charAt(0) === '#' || inline.test(v)) return;
+          var url = new URL(v, document.baseURI).href;
+          if (out.indexOf(url) < 0) out.push(url);
+        });
+      });
+    return out;
+  }
   function report(done) {
     var divs = document.querySelectorAll('.plotly-graph-div');
     var rendered = 0;
@@ -79,7 +97,8 @@ SELFTEST_JS = """
       figures: divs.length,
       rendered: rendered,
       scatter_points: document.querySelectorAll('#fig-scatter .scatterlayer .point').length,
-      errors: window.__bopbenchErrors || []
+      errors: window.__bopbenchErrors || [],
+      requests: external()
     };
     document.getElementById('bopbench-selftest').textContent = JSON.stringify(out);
     return true;

@@ -27,6 +27,8 @@ STAGES: tuple[str, ...] = ("ingestion", "target_features", "matching", "refineme
 
 QUERY_CACHING_METRIC = "sec_per_object_query_caching"
 RECALL_PREFIX = "recall_obj_"
+DETECTION_TASKS = ("detection", "bop24")
+"""``task`` tag values whose runs report AP (BOP24 6D detection) instead of AR."""
 MISSING = "—"
 """How a missing value is written in tables and hover texts."""
 
@@ -48,7 +50,8 @@ class RunRecord:
         dataset: ``dataset`` tag (BOP dataset name, e.g. ``synth``, ``tless``); "?" if absent.
         ensemble: ``ensemble`` tag, segmenters joined by "+" (e.g. ``tight+bloated``); "?" if absent.
         config: ``config`` tag (preset name); "?" if absent.
-        task: ``task`` tag (``bop19`` / ``bop24``); "bop19" if absent.
+        task: ``task`` tag: ``localization`` (BOP19, AR) or ``detection`` (BOP24, AP), as the
+            pipelines log it (``bop19`` / ``bop24`` are accepted too); "localization" if absent.
         metrics: latest value of every metric; NaN / inf values are dropped (treated as missing).
         params: the run's params (strings).
         tags: the run's tags (strings).
@@ -85,7 +88,7 @@ class RunRecord:
             return "AR"
         if "AP" in self.metrics:
             return "AP"
-        return "AP" if self.task == "bop24" else "AR"
+        return "AP" if self.task in DETECTION_TASKS else "AR"
 
     @property
     def score(self) -> float | None:
@@ -195,6 +198,19 @@ def _filter_string(runs_filter: str | None) -> str:
     return f"{base} and {f}"
 
 
+def _check_store_exists(tracking_uri: str) -> None:
+    """A ``sqlite:///path`` store must exist: MLflow would silently create an empty one."""
+    from pathlib import Path
+
+    if not tracking_uri.startswith("sqlite:///"):
+        return
+    path = tracking_uri[len("sqlite:///"):]
+    if path in ("", ":memory:") or Path(path).exists():
+        return
+    raise ReportError(f"tracking store {tracking_uri!r}: {path} does not exist; run `make bench` (or "
+                      "`bopbench bench`) first, or pass --tracking-uri pointing at the bench's store")
+
+
 def load_runs(tracking_uri: str, experiment: str = "bopbench", runs_filter: str | None = None) -> list[RunRecord]:
     """Read the child runs of ``experiment`` from the tracking store at ``tracking_uri``.
 
@@ -214,6 +230,7 @@ def load_runs(tracking_uri: str, experiment: str = "bopbench", runs_filter: str 
     from mlflow.exceptions import MlflowException
     from mlflow.tracking import MlflowClient
 
+    _check_store_exists(tracking_uri)
     client = MlflowClient(tracking_uri=tracking_uri)
     try:
         exp = client.get_experiment_by_name(experiment)
@@ -247,7 +264,7 @@ def load_runs(tracking_uri: str, experiment: str = "bopbench", runs_filter: str 
             dataset=tags.get("dataset", "?"),
             ensemble=tags.get("ensemble", "?"),
             config=tags.get("config", "?"),
-            task=tags.get("task", "bop19"),
+            task=tags.get("task", "localization"),
             metrics=_finite_metrics(run.data.metrics),
             params=dict(run.data.params),
             tags=tags,

@@ -8,7 +8,7 @@ import numpy as np
 
 from bopbench.reports.palette import config_symbols, ensemble_colors
 from bopbench.reports.pareto import pareto_front
-from bopbench.reports.runs import RunRecord, fmt, unique_labels
+from bopbench.reports.runs import MISSING, RunRecord, fmt, unique_labels
 
 MAX_HOVER_PARAMS = 12
 LOG_X_RATIO = 20.0
@@ -53,15 +53,27 @@ class ScatterData:
         return sum(len(p.points) for p in self.panels)
 
 
-def _hover(r: RunRecord, label: str) -> str:
+HOVER_SKIP_PARAMS = ("bop_root", "dataset_root", "dataset", "ensemble", "name")
+"""Params already shown (dataset, ensemble, config name) or not about the method (paths)."""
+
+
+def varying_params(runs: list[RunRecord]) -> list[str]:
+    """Param names whose value differs between ``runs`` (missing counts as a value), sorted.
+
+    These are what tells the configs of the report apart, so the hover shows them first.
+    """
+    keys = sorted({k for r in runs for k in r.params} - set(HOVER_SKIP_PARAMS))
+    return [k for k in keys if len({r.params.get(k) for r in runs}) > 1]
+
+
+def _hover(r: RunRecord, label: str, keys: list[str]) -> str:
     lines = [f"<b>{label}</b>", f"config: {r.config}", f"ensemble: {r.ensemble}",
              f"{r.score_name}: {fmt(r.score)}", f"FPS: {fmt(r.fps, 2)}", f"s/image: {fmt(r.sec_per_image, 3)}",
              f"run: {r.run_id[:12]}"]
-    params = sorted(r.params.items())
-    for k, v in params[:MAX_HOVER_PARAMS]:
-        lines.append(f"{k} = {v}")
-    if len(params) > MAX_HOVER_PARAMS:
-        lines.append(f"... {len(params) - MAX_HOVER_PARAMS} more params")
+    for k in keys[:MAX_HOVER_PARAMS]:
+        lines.append(f"{k} = {r.params.get(k, MISSING)}")
+    if len(keys) > MAX_HOVER_PARAMS:
+        lines.append(f"... {len(keys) - MAX_HOVER_PARAMS} more differing params")
     return "<br>".join(lines)
 
 
@@ -71,6 +83,7 @@ def scatter_data(runs: list[RunRecord]) -> ScatterData:
     Runs lacking AR/AP or FPS (and ``mean_time``) are listed in ``unplotted``, not dropped silently.
     """
     labels = unique_labels(runs)
+    keys = varying_params(runs)
     groups: dict[tuple[str, str], list[ScatterPoint]] = {}
     unplotted = []
     for r in runs:
@@ -81,7 +94,7 @@ def scatter_data(runs: list[RunRecord]) -> ScatterData:
         groups.setdefault((r.dataset, r.task), []).append(ScatterPoint(
             run_id=r.run_id, label=labels[r.run_id], dataset=r.dataset, task=r.task, ensemble=r.ensemble,
             config=r.config, score_name=r.score_name, score=float(r.score), fps=float(r.fps),
-            hover=_hover(r, labels[r.run_id])))
+            hover=_hover(r, labels[r.run_id], keys)))
     panels = []
     for (dataset, task), pts in sorted(groups.items()):
         idx = pareto_front(np.array([p.fps for p in pts]), np.array([p.score for p in pts]))

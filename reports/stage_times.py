@@ -75,8 +75,11 @@ def stage_figure(data: StageTimes):
                          text=[fmt(v, 2) if v is not None else MISSING for v in qc], textposition="auto",
                          hovertext=[f"{data.labels[i]}<br>query caching: {fmt(v, 3)} s/object" for i, v in enumerate(qc)],
                          hoverinfo="text"), row=1, col=2)
-    fig.update_layout(template="plotly_white", barmode="stack", height=max(300, 120 + 34 * len(ylabels)),
-                      margin=dict(l=20, r=20, t=50, b=50), legend=dict(orientation="h", y=-0.12, traceorder="normal"),
+    # legend below the axis titles at a fixed distance in px (container coordinates), whatever the height
+    fig.update_layout(template="plotly_white", barmode="stack", height=max(320, 160 + 34 * len(ylabels)),
+                      margin=dict(l=20, r=20, t=50, b=90),
+                      legend=dict(orientation="h", yref="container", y=0.0, yanchor="bottom", x=0.5,
+                                  xanchor="center", traceorder="normal"),
                       yaxis=dict(autorange="reversed", automargin=True))
     fig.update_xaxes(title_text="s / image", row=1, col=1)
     fig.update_xaxes(title_text="s / object", row=1, col=2)

@@ -1,7 +1,7 @@
 """Per-dataset table (like FreeZeV2's Table 3): AR per dataset, mean AR and seconds per image.
 
 Rows are methods (segmentation ensemble x config), grouped by ensemble; one table per task
-(BOP19 reports AR, BOP24 AP). The best value of each column is bold: the maximum for the
+(localization / BOP19 reports AR, detection / BOP24 AP). The best value of each column is bold: the maximum for the
 accuracy columns, the minimum for seconds per image.
 """
 from __future__ import annotations
@@ -23,7 +23,7 @@ class DatasetTable:
     """One task's table.
 
     Attributes:
-        task: ``bop19`` or ``bop24``.
+        task: the runs' ``task`` tag (``localization`` → AR, ``detection`` → AP).
         score_name: ``AR`` or ``AP``.
         columns: dataset names, then ``MEAN_COL`` and ``TIME_COL``.
         rows: ``(ensemble, config)`` per row, grouped by ensemble (single segmenters first).

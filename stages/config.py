@@ -39,6 +39,10 @@ class QueryConfig:
     crop_size: int = 224  # each view's object crop (square box around the rendered mask) is resized to this
     geo_voxel_rel: float = 0.04  # geometric support cloud voxel size, x diameter (targets reuse it)
     normal_radius_rel: float = 0.1  # normal estimation radius for geometric descriptors, x diameter
+    # "views": each point's geometric descriptor is the weighted mean over the rendered views of the
+    # descriptor computed on that view's visible surface only (as a target sees it; FPFH is not robust
+    # to the missing far side); "model": one descriptor on the whole-model cloud (as the paper does with GeDi)
+    geo_source: str = "views"
 
 
 @dataclass(frozen=True)

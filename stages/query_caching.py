@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bopbench.core.camera import project
+from bopbench.core.camera import depth_to_points, project
 from bopbench.core.errors import ConfigError, DataError
 from bopbench.core.mesh import Mesh, vertex_normals
 
@@ -223,6 +223,14 @@ def query_features(
     K = np.array([[f, 0.0, (S - 1) / 2.0], [0.0, f, (S - 1) / 2.0], [0.0, 0.0, 1.0]])
     dist = f * d / (cfg.object_fill * S)
     tol = cfg.visibility_tol_rel * d
+    if cfg.geo_source not in ("views", "model"):
+        raise ConfigError(f"query.geo_source: unknown {cfg.geo_source!r}; known: model, views")
+    from_views = cfg.geo_source == "views"
+    voxel = cfg.geo_voxel_rel * d
+    normal_radius = cfg.normal_radius_rel * d
+    radii = np.asarray([s * d for s in cfg.geo_scales], dtype=np.float32)
+    geo_acc = [np.zeros((n_raw, geometric.dim), np.float64) for _ in radii] if from_views else []
+    t_geo = 0.0
     acc = np.zeros((n_raw, visual.dim), np.float64)
     wsum = np.zeros(n_raw, np.float64)
     counts = np.zeros(n_raw, np.int32)
@@ -269,6 +277,14 @@ def query_features(
             w = np.abs(np.einsum("ij,ij->i", nrm_raw[idx] @ R.T, ray))
         else:
             w = np.ones(len(idx))
+        if from_views:
+            tg = time.perf_counter()
+            vpts, _ = depth_to_points(depth, K, obj_mask)
+            support = vpts[voxel_support(vpts, voxel)]
+            sup_n = estimate_normals(support, normal_radius, towards=np.zeros(3))
+            for s_i, r in enumerate(radii):
+                geo_acc[s_i][idx] += w[:, None] * geometric.describe(support, sup_n, pc[idx], float(r))
+            t_geo += time.perf_counter() - tg
         box = square_box(obj_mask)
         crop = crop_square(out.color, box, cfg.crop_size)
         pending.append((crop, idx, image_to_crop(uv[idx], box, cfg.crop_size), w))
@@ -289,14 +305,14 @@ def query_features(
 
     # ---- geometric descriptors from the voxelised raw cloud
     tg = time.perf_counter()
-    voxel = cfg.geo_voxel_rel * d
-    normal_radius = cfg.normal_radius_rel * d
-    sup_idx = voxel_support(pts_raw, voxel)
-    support = pts_raw[sup_idx]
-    sup_n = estimate_normals(support, normal_radius, reference_normals=nrm_raw[sup_idx])
-    radii = np.asarray([s * d for s in cfg.geo_scales], dtype=np.float32)
-    f_geo = [geometric.describe(support, sup_n, pts_raw[keep], float(r)) for r in radii]
-    t_geo = time.perf_counter() - tg
+    if from_views:
+        f_geo = [(a[keep] / wsum[keep, None]).astype(np.float32) for a in geo_acc]
+    else:
+        sup_idx = voxel_support(pts_raw, voxel)
+        support = pts_raw[sup_idx]
+        sup_n = estimate_normals(support, normal_radius, reference_normals=nrm_raw[sup_idx])
+        f_geo = [geometric.describe(support, sup_n, pts_raw[keep], float(r)) for r in radii]
+    t_geo += time.perf_counter() - tg
 
     # ---- PCA + fusion
     vis_pca = fit_pca(f_vis, n_scales * cfg.geo_dim, what=f"{visual.name} visual features")

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial import cKDTree
+from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import cdist
 
 from bopbench.core.errors import ConfigError, DataError
@@ -320,6 +320,23 @@ class TestDetections:
         assert n_union == n_t + only_bloated == n_b + only_tight
         assert n_union > max(n_t, n_b)
 
+    @pytest.mark.parametrize("a, b", [("tight", "bloated"), ("tight", "noisy"), ("bloated", "noisy")])
+    def test_union_of_two_segmenters_covers_more_well_visible_instances(self, ds, a, b):
+        """Among GT instances with visib_fract >= 0.5, count those covered (IoU >= 0.5, right
+        object) by a, by b and by a + b together (the union of their detections, as an ensemble
+        does): each segmenter finds some that the other misses, so the union beats both."""
+        well_visible = {(s, i, inst) for s, i in _images(ds)
+                        for inst, info in enumerate(ds.gt_info(s, i)) if info.visib_fract >= 0.5}
+        dets_a, dets_b = (read_detections(ds.default_detections(n)) for n in (a, b))
+        cov_a, cov_b, cov_ab = (_match(d, ds) for d in (dets_a, dets_b, dets_a + dets_b))
+        n_a, n_b, n_ab = (sum(c[k] for k in well_visible) for c in (cov_a, cov_b, cov_ab))
+        only_a = sum(cov_a[k] and not cov_b[k] for k in well_visible)
+        only_b = sum(cov_b[k] and not cov_a[k] for k in well_visible)
+        assert len(well_visible) >= 20
+        assert only_a >= 1 and only_b >= 1, (a, only_a, b, only_b)
+        assert n_ab == n_a + only_b == n_b + only_a  # the union adds exactly the other's finds
+        assert n_ab > max(n_a, n_b)
+
     def test_error_profiles(self, ds):
         tight = read_detections(ds.default_detections("tight"))
         bloated = read_detections(ds.default_detections("bloated"))
@@ -380,3 +397,80 @@ def test_default_preset(tmp_path):
     assert ds.targets_bop19()
     assert (path / "dataset_info.md").is_file()
     print(f"default preset generated in {elapsed:.1f} s")
+
+
+@pytest.fixture(scope="module")
+def toolkit():
+    """The official BOP toolkit's bop_toolkit_lib (inout, misc) from $BOP_TOOLKIT_DIR, unmodified."""
+    import importlib
+    import os
+    import sys
+
+    tk = os.environ.get("BOP_TOOLKIT_DIR")
+    if not tk:
+        pytest.skip("set BOP_TOOLKIT_DIR to a bop_toolkit checkout to run this check")
+    sys.path.insert(0, tk)
+    try:
+        return importlib.import_module("bop_toolkit_lib.inout"), importlib.import_module("bop_toolkit_lib.misc")
+    finally:
+        sys.path.remove(tk)
+
+
+@pytest.mark.toolkit
+def test_official_toolkit_reads_the_synthetic_dataset(ds, synth_root, toolkit):
+    """bop_toolkit_lib's loaders read DIR/synth unmodified and agree with bopbench's reader: camera,
+    scene_camera, scene_gt, scene_gt_info, models_info (its symmetries map the models onto
+    themselves as the toolkit expands them), PLY models, images, masks, and the targets the
+    toolkit derives from the GT (inout.get_im_targets) equal test_targets_bop19.json."""
+    inout, misc = toolkit
+    path = synth_root / "synth"
+    cam = inout.load_cam_params(path / "camera.json")
+    assert cam["im_size"] == (640, 480) and cam["depth_scale"] == synth.DEPTH_SCALE
+    targets = inout.load_json(path / "test_targets_bop19.json")
+    want = {(t["scene_id"], t["im_id"], t["obj_id"]): t["inst_count"] for t in targets}
+    derived = {}
+    for s in ds.scene_ids:
+        sp = path / "test" / f"{s:06d}"
+        gt = inout.load_scene_gt(sp / "scene_gt.json")
+        cams = inout.load_scene_camera(sp / "scene_camera.json")
+        info = inout.load_json(sp / "scene_gt_info.json", keys_to_int=True)
+        assert sorted(gt) == sorted(cams) == sorted(info) == ds.image_ids(s)
+        for i in ds.image_ids(s):
+            c = ds.camera(s, i)
+            np.testing.assert_allclose(cams[i]["cam_K"], c.K)
+            np.testing.assert_allclose(cams[i]["cam_R_w2c"], c.R_w2c)
+            np.testing.assert_allclose(cams[i]["cam_t_w2c"].ravel(), c.t_w2c)
+            assert cams[i]["depth_scale"] == c.depth_scale
+            for a, b in zip(gt[i], ds.gt(s, i), strict=True):
+                assert a["obj_id"] == b.obj_id
+                np.testing.assert_allclose(a["cam_R_m2c"], b.R)
+                np.testing.assert_allclose(a["cam_t_m2c"].ravel(), b.t)
+            for a, b in zip(info[i], ds.gt_info(s, i), strict=True):
+                assert a["px_count_all"] == b.px_count_all and a["visib_fract"] == b.visib_fract
+                assert a["bbox_obj"] == list(b.bbox_obj) and a["bbox_visib"] == list(b.bbox_visib)
+            for oid, t in inout.get_im_targets(gt[i], info[i], 0.1).items():
+                derived[(s, i, oid)] = t["inst_count"]
+        depth = inout.load_depth(sp / "depth" / "000000.png") * cam["depth_scale"]
+        np.testing.assert_allclose(depth, ds.depth_mm(s, 0), atol=1e-3)
+        np.testing.assert_array_equal(inout.load_im(sp / "rgb" / "000000.png"), ds.rgb(s, 0))
+        mv = inout.load_im(sp / "mask_visib" / "000000_000000.png")
+        np.testing.assert_array_equal(mv > 0, ds.mask_visib(s, 0, 0))
+    assert derived == want
+    for folder in ("models", "models_eval"):
+        infos = inout.load_json(path / folder / "models_info.json", keys_to_int=True)
+        assert sorted(infos) == ds.obj_ids
+        for oid, mi in infos.items():
+            model = inout.load_ply(path / folder / f"obj_{oid:06d}.ply")
+            pts = model["pts"].astype(np.float64)
+            assert model["colors"].shape == pts.shape and model["faces"].shape[1] == 3
+            mine = ds._load_model(folder, oid)
+            np.testing.assert_allclose(pts, mine.vertices, atol=1e-4)
+            hull = pts[ConvexHull(pts).vertices]  # the farthest pair lies on the hull (keeps pdist small)
+            assert mi["diameter"] == pytest.approx(misc.calc_pts_diameter2(hull), abs=1e-3)
+            if folder == "models_eval":
+                # the toolkit's expansion of the listed symmetries (continuous ones every 0.05 rad)
+                tree = cKDTree(pts)
+                syms = misc.get_symmetry_transformations(mi, max_sym_disc_step=0.05)
+                for sym in syms[:: max(1, len(syms) // 40)]:
+                    dist, _ = tree.query(pts @ sym["R"].T + sym["t"].ravel())
+                    assert dist.max() < 0.6 * synth_models.EVAL_STEP_MM, (oid, sym)

@@ -41,7 +41,3 @@ def synth_root(tmp_path_factory) -> Path:
     generate(root, seed=0, preset="tiny")
     return root
 
-
-# A reduced FreeZeV2 for fast tests with the real stages.
-FAST = ["matching.ransac_iterations=500", "query.n_points=800", "query.icosphere_subdivisions=1",
-        "query.min_views=4", "target.n_dense_points=800"]

@@ -1,7 +1,8 @@
 """The content-addressed cache and the DAG: fill / read back / change one input.
 
 Uses the stand-in stages of toy_stages.py on a hand-made mini dataset (6 images, 2 objects):
-the assertions are about which nodes ran, which is independent of what the stages compute.
+the assertions are about which nodes ran, which is independent of what the stages compute
+(the same pattern with the real stages is in test_pipeline_real.py).
 """
 from __future__ import annotations
 
@@ -76,55 +77,74 @@ class TestCacheStore:
             Cache(tmp_path).arrays("nms-0123")
 
 
+def times(images, n):
+    """Each image ``n`` times, sorted: the units of ``n`` per-candidate nodes per image."""
+    return sorted(im for im in images for _ in range(n))
+
+
 class TestFillReadChange:
+    """The mini dataset: segmenter ``sa`` gives 4 candidate masks per image (M = N + 1 = 2
+    per object, 2 objects); image 0 has no depth, so its 4 candidates are skipped after
+    target features and the image fails in NMS; ``sb`` gives 2 more masks on image 1."""
+
     def test_cold_warm_k_segmenter(self, toy_opts):
-        # cold: every node runs
+        # cold: every node runs (matching / refinement of image 0's skipped candidates: no work)
         opts = toy_opts()
         cold = run_benchmark(opts)
-        r = ran_units(cold)
-        assert r["ingestion"] == ["sa"] and r["query_caching"] == [1, 2]
-        for s in ("target_features", "matching", "refinement", "nms"):
-            assert r[s] == (IMAGES if s == "target_features" else GOOD), s
+        assert ran_units(cold) == {"ingestion": ["sa"], "query_caching": [1, 2], "target_features": times(IMAGES, 4),
+                                   "matching": times(GOOD, 4), "refinement": times(GOOD, 4), "nms": IMAGES}
         csv_cold = cold.results[0].csv_path.read_text()
+        poses_cold = _poses(cold.results[0].csv_path)
         assert len(read_results_csv(cold.results[0].csv_path)) == 2 * len(GOOD)
+        assert cold.results[0].metrics["cache_hits"] == 0
 
-        # warm: nothing computes (only the always-failing image 0 is retried), same CSV poses
+        # warm: nothing computes, the same CSV (the time column is the stored compute time)
         warm = run_benchmark(opts)
-        assert ran_units(warm) == {"target_features": [(1, 0)]}
-        assert _poses(warm.results[0].csv_path) == _poses(cold.results[0].csv_path)
-        assert warm.results[0].metrics["cache_hits"] > 0
-        # the time column of cached nodes is their stored compute time
+        assert ran_units(warm) == {}
         assert warm.results[0].csv_path.read_text() == csv_cold
+        assert warm.results[0].metrics["cache_misses"] == 0 and warm.results[0].metrics["cache_hits"] > 0
+        assert warm.results[0].failed.keys() == {(1, 0)}  # the cached outcome of image 0 is still a failure
 
         # matching.k changed: matching, refinement, NMS only
         opts_k = toy_opts(cfg=build_config(overrides=["matching.k=2"]))
-        rk = ran_units(run_benchmark(opts_k))
-        assert rk == {"target_features": [(1, 0)], "matching": GOOD, "refinement": GOOD, "nms": GOOD}
+        run_k = run_benchmark(opts_k)
+        assert ran_units(run_k) == {"matching": times(GOOD, 4), "refinement": times(GOOD, 4), "nms": IMAGES}
+        assert _poses(run_k.results[0].csv_path) != poses_cold  # k enters the toy poses
 
         # a refinement-only change leaves matching cached
         rr = ran_units(run_benchmark(toy_opts(cfg=build_config(overrides=["matching.k=2", "refinement.alpha=0.5"]))))
-        assert rr == {"target_features": [(1, 0)], "refinement": GOOD, "nms": GOOD}
+        assert rr == {"refinement": times(GOOD, 4), "nms": IMAGES}
 
-        # a new segmenter: its ingestion, and the per-image nodes of the one image it reports
+        # a new segmenter: its ingestion, the nodes of its own 2 masks, and the NMS of the one image it reports
         rs = ran_units(run_benchmark(toy_opts(ensembles=[("sa", "sb")])))
-        assert rs == {"ingestion": ["sb"], "target_features": [(1, 0), (1, 1)], "matching": [(1, 1)],
-                      "refinement": [(1, 1)], "nms": [(1, 1)]}
+        assert rs == {"ingestion": ["sb"], "target_features": [(1, 1)] * 2, "matching": [(1, 1)] * 2,
+                      "refinement": [(1, 1)] * 2, "nms": [(1, 1)]}
+
+        # back to the first config: everything is still in the cache
+        assert ran_units(run_benchmark(opts)) == {}
 
     def test_several_ensembles_share_nodes(self, toy_opts):
         run = run_benchmark(toy_opts(ensembles=parse_ensembles(None, "sa;sb;sa,sb")))
         assert [r.label for r in run.results] == ["sa", "sb", "sa+sb"]
         r = ran_units(run)
-        # sa+sb shares every node with sa but image 1's; sb alone has nodes for all 6 images
-        # (5 of them without candidates, image 0 included: nothing to fail on)
-        assert r["matching"] == sorted(GOOD + IMAGES + [(1, 1)])
+        # a mask shared by several ensembles is one node: sa's 4 per image and sb's 2 on image 1;
+        # NMS per image and ensemble (sb alone: its 5 images without candidates have an empty NMS,
+        # sa+sb differs from sa on image 1 only)
+        assert r["target_features"] == sorted(times(IMAGES, 4) + [(1, 1)] * 2)
+        assert r["matching"] == sorted(times(GOOD, 4) + [(1, 1)] * 2)
+        assert r["nms"] == sorted(IMAGES + IMAGES + [(1, 1)])
         sb = run.results[1]
         assert sb.failed == {} and run.results[0].failed.keys() == {(1, 0)}
         assert {e.im_id for e in read_results_csv(sb.csv_path)} == {1}
+        # the union's time of image 1 covers the masks of both segmenters
+        sa, union = run.results[0], run.results[2]
+        assert union.image_times[(1, 1)] > sa.image_times[(1, 1)]
+        assert union.image_times[(1, 2)] == pytest.approx(sa.image_times[(1, 2)])
 
     def test_limit_images(self, toy_opts):
         run = run_benchmark(toy_opts(limit_images=3))
         assert run.results[0].n_images == 3
-        assert ran_units(run)["target_features"] == IMAGES[:3]
+        assert ran_units(run)["nms"] == IMAGES[:3]
 
 
 class TestFailures:
@@ -132,7 +152,7 @@ class TestFailures:
         run = run_benchmark(toy_opts())
         res = run.results[0]
         assert list(res.failed) == [(1, 0)]
-        assert "no valid depth inside the mask" in res.failed[(1, 0)] or "all 4 candidates failed" in res.failed[(1, 0)]
+        assert "all 4 candidates skipped" in res.failed[(1, 0)] and "no valid depth inside the mask" in res.failed[(1, 0)]
         assert res.metrics["failed_images"] == 1 and res.n_images == 6
         assert "1 of 6 images failed" in failure_summary(run)
         assert (res.out_dir / "failures.json").read_text().count("1/0") == 1

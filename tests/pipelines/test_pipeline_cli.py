@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import FAST
+from pipelines_helpers import FAST
 
 from bopbench.pipelines.cli import main
 

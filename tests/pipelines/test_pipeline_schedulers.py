@@ -93,17 +93,22 @@ def test_killed_run_resumes(toy_opts, mini_root, tmp_path):
     nms_dir = cache_dir / "nms"
     t0 = time.time()
     while time.time() - t0 < 90:
-        if nms_dir.is_dir() and len(list(nms_dir.glob("*.json"))) >= 2:
+        if nms_dir.is_dir() and len(list(nms_dir.glob("*.json"))) >= 3:
             break
         time.sleep(0.05)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    done_before = Cache(cache_dir).info()
-    assert 2 <= done_before["nms"]["entries"] < 5, done_before  # killed after about half of the 5 good images
+    done_before = {s: d["entries"] for s, d in Cache(cache_dir).info().items()}
+    assert 2 <= done_before["nms"] <= 4, done_before  # killed after about half of the 6 images
 
     resumed = run_benchmark(toy_opts(cache_dir=cache_dir, out_dir=tmp_path / "o2"))
     assert _poses(resumed.results[0].csv_path) == _poses(full.results[0].csv_path)
-    ran_nms = [m for m in resumed.metas.values() if m["stage"] == "nms" and m["ran"]]
-    assert len(ran_nms) == 5 - done_before["nms"]["entries"]  # only the missing nodes recomputed
-    assert not any(m["ran"] for m in resumed.metas.values() if m["stage"] in ("ingestion", "query_caching"))
-    assert not list(cache_dir.rglob("*.tmp*")) or all(p.stat().st_size >= 0 for p in cache_dir.rglob("*.tmp*"))
+    # only the missing nodes recomputed: per stage, the nodes that ran = all - those cached before
+    total = {s: d["entries"] for s, d in Cache(tmp_path / "ref").info().items()}
+    ran = {}
+    for m in resumed.metas.values():
+        ran[m["stage"]] = ran.get(m["stage"], 0) + bool(m["ran"])
+    for stage in ("ingestion", "query_caching", "target_features", "matching", "refinement", "nms"):
+        assert ran.get(stage, 0) == total[stage] - done_before.get(stage, 0), stage
+    assert ran["nms"] >= 2
+    assert {s: d["entries"] for s, d in Cache(cache_dir).info().items()} == total

@@ -4,7 +4,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import FAST
+from pipelines_helpers import FAST
 from mlflow.tracking import MlflowClient
 
 from bopbench.datasets.results import read_results_csv

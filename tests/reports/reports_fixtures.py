@@ -59,7 +59,7 @@ def make_store(root: Path, experiment: str = "bopbench", seed: int = 0, drop=Non
                 for k in drop.get((d, e, c), []):
                     m.pop(k, None)
                 tags = {"bopbench.role": "child", "mlflow.parentRunId": parent.info.run_id, "dataset": d,
-                        "ensemble": e, "config": c, "task": "bop19"}
+                        "ensemble": e, "config": c, "task": "localization"}
                 n_run += 1
                 run = client.create_run(exp_id, tags=tags, run_name=f"{d}-{e}-{c}", start_time=now + n_run)
                 rid = run.info.run_id

@@ -16,8 +16,12 @@ import pytest
 
 from reports_fixtures import MISSING_AR
 
+# Headless, and off the network: no name resolves, every proxied request goes to a closed
+# port, and the background services that phone home are disabled.
 CHROMIUM_FLAGS = ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                  "--host-resolver-rules=MAP * ~NOTFOUND", "--proxy-server=http://127.0.0.1:9",
                   "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                  "--disable-domain-reliability", "--disable-client-side-phishing-detection", "--no-pings",
                   "--disable-default-apps", "--disable-extensions", "--hide-scrollbars", "--mute-audio")
 VIRTUAL_TIME_MS = 20000
 TIMEOUT_S = 120
@@ -72,6 +76,7 @@ def test_report_renders_in_chromium(chromium, logged, report_dir, tmp_path):
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = selftest(proc.stdout)
     assert result["errors"] == [], result["errors"]
+    assert result["requests"] == [], result["requests"]  # self-contained: nothing fetched
     assert console_errors(proc.stderr) == []
     assert result["figures"] == result["rendered"] == 4
     # one scatter mark per run that has AR and FPS (all but the run without AR)
@@ -92,7 +97,10 @@ def test_selftest_catches_script_errors(chromium, report_dir, tmp_path):
     """The check above can fail: a page with a broken script is reported as such."""
     page = (report_dir / "index.html").read_text()
     broken = tmp_path / "broken.html"
-    broken.write_text(page.replace("</main>", "<script>undefinedFunctionOfTheReport();</script></main>"))
+    png = (report_dir / "figures" / "scatter.png").as_uri()
+    broken.write_text(page.replace("</main>", "<script>undefinedFunctionOfTheReport();</script>"
+                                              f'<img src="{png}"></main>'))
     proc = run_chromium(chromium, broken.as_uri(), tmp_path, "--dump-dom")
     result = selftest(proc.stdout)
     assert any("undefinedFunctionOfTheReport" in e for e in result["errors"]), result
+    assert [u.rsplit("/", 1)[-1] for u in result["requests"]] == ["scatter.png"], result  # not self-contained

@@ -293,7 +293,7 @@ class TestPage:
             assert f'id="{div}"' in page
 
     def test_pngs(self, report_dir):
-        for name in ("scatter", "table_bop19", "ensembles", "stage_times", "recall"):
+        for name in ("scatter", "table_localization", "ensembles", "stage_times", "recall"):
             png = report_dir / "figures" / f"{name}.png"
             head = png.read_bytes()[:24]
             assert head[:8] == b"\x89PNG\r\n\x1a\n", name

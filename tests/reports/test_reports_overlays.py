@@ -43,7 +43,7 @@ def scene(tmp_path_factory):
     ids = {}
     for ens, ar in (("tight", 0.9), ("bloated", 0.4)):
         run = client.create_run(exp, tags={"bopbench.role": "child", "mlflow.parentRunId": parent.info.run_id,
-                                           "dataset": "synth", "ensemble": ens, "config": "fast", "task": "bop19"})
+                                           "dataset": "synth", "ensemble": ens, "config": "fast", "task": "localization"})
         rid = run.info.run_id
         client.log_batch(rid, metrics=[Metric("AR", ar, 0, 0), Metric("fps", 2.0, 0, 0)],
                          params=[Param("dataset_root", str(bop_root))])
@@ -111,7 +111,7 @@ def test_report_overlays_and_mssd(scene, tmp_path):
                 assert e["mssd_mm"] == pytest.approx(0.0, abs=1e-6)  # estimate = GT pose
     assert seen_shifted
     # the PNGs are inlined, byte for byte
-    inlined = re.findall(r'src="data:image/png;base64,([^"]+)"', page)
+    inlined = re.findall(r'<img [^>]*src="data:image/png;base64,([^"]+)"', page)  # (plotly.js has one too)
     files = sorted((tmp_path / "rep" / "overlays").glob("overlay_*.png"))
     assert len(inlined) == len(files) == 2
     assert sorted(base64.b64decode(s) for s in inlined) == sorted(f.read_bytes() for f in files)
@@ -125,4 +125,4 @@ def test_overlay_bad_input(scene, tmp_path):
                          dataset_root=tmp_path / "nowhere")
     page = index.read_text()
     assert "overlays skipped" in page and "nowhere" in page
-    assert "data:image/png;base64" not in page
+    assert not re.search(r'<img [^>]*src="data:image/png', page)

@@ -50,9 +50,12 @@ perf: setup
 bench: setup
 	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
 		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),)
+	@$(MAKE) --no-print-directory report
 
+# The bench's store: $MLFLOW_TRACKING_URI when set (bench tracks there), else $(OUT)/mlflow.db.
 report: setup
-	$(VENV)/bin/bopbench report --experiment $(EXPERIMENT) --tracking-uri sqlite:///$(OUT)/mlflow.db --out $(OUT)/report
+	$(VENV)/bin/bopbench report --experiment $(EXPERIMENT) --tracking-uri "$${MLFLOW_TRACKING_URI:-sqlite:///$(OUT)/mlflow.db}" \
+		--out $(OUT)/report
 
 ui: setup
 	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(VENV)/bin/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \

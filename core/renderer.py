@@ -48,7 +48,12 @@ class RenderResult:
 class Renderer:
     """An offscreen renderer of fixed image size (width, height) in pixels."""
 
-    def __init__(self, width: int, height: int, znear: float = ZNEAR_MM, zfar: float = ZFAR_MM):
+    def __init__(self, width: int, height: int, znear: float = ZNEAR_MM, zfar: float = ZFAR_MM,
+                 msaa: bool = True, depth_bits: int = 24):
+        """``msaa=False`` renders one sample per pixel, at the pixel centre (pyrender's default is
+        4x multisampling, whose depth read-back is one sub-pixel sample, not the centre);
+        ``depth_bits`` 16 / 24 / 32 sets the z-buffer precision. ``msaa=False, depth_bits=16``
+        reproduces the BOP toolkit's vispy depth renderer (single-sample FBO, 16-bit depth)."""
         import pyrender  # imported late: PYOPENGL_PLATFORM must be set first
 
         self._pyrender = pyrender
@@ -62,6 +67,29 @@ class Renderer:
         self._cam_node = None
         self._light_node = None
         self._obj_nodes: list = []
+        if not msaa or depth_bits != 24:
+            self._set_framebuffer(msaa, depth_bits)
+
+    def _set_framebuffer(self, msaa: bool, depth_bits: int) -> None:
+        """Re-specify pyrender's offscreen render targets (samples, depth format) once."""
+        from OpenGL import GL
+
+        formats = {16: GL.GL_DEPTH_COMPONENT16, 24: GL.GL_DEPTH_COMPONENT24, 32: GL.GL_DEPTH_COMPONENT32}
+        if depth_bits not in formats:
+            raise ValueError(f"Renderer: depth_bits must be 16, 24 or 32, got {depth_bits}")
+        self._setup([], np.eye(3), 0.0, 0.0, (0, 0, 0), None)
+        self._renderer.render(self._scene, flags=self._pyrender.RenderFlags.DEPTH_ONLY)  # allocates the targets
+        r = self._renderer._renderer  # pyrender.Renderer: renders into _main_fb_ms, blits to _main_fb
+        self._renderer._platform.make_current()
+        samples = 4 if msaa else 0
+        w, h = r._main_fb_dims
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, r._main_cb_ms)
+        GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, GL.GL_RGBA, w, h)
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, r._main_db_ms)
+        GL.glRenderbufferStorageMultisample(GL.GL_RENDERBUFFER, samples, formats[depth_bits], w, h)
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, r._main_db)
+        GL.glRenderbufferStorage(GL.GL_RENDERBUFFER, formats[depth_bits], w, h)
+        GL.glBindRenderbuffer(GL.GL_RENDERBUFFER, 0)
 
     # ------------------------------------------------------------------ meshes
     def has_mesh(self, key) -> bool:
@@ -80,16 +108,17 @@ class Renderer:
         faces = np.asarray(mesh.faces, dtype=np.int64).reshape(-1, 3)
         if len(faces) == 0:
             raise ValueError(f"Renderer.add_mesh({key!r}): the mesh has no faces to render")
-        tm = trimesh.Trimesh(
-            vertices=np.asarray(mesh.vertices, dtype=np.float64),
-            faces=faces,
-            vertex_colors=np.concatenate([colors, np.full((len(colors), 1), 255, np.uint8)], axis=1),
-            process=False,
-        )
-        if mesh.normals is not None:
-            tm.vertex_normals = np.asarray(mesh.normals, dtype=np.float64)
-        material = pr.MetallicRoughnessMaterial(metallicFactor=0.0, roughnessFactor=0.9, baseColorFactor=np.ones(4))
-        self._meshes[key] = pr.Mesh.from_trimesh(tm, material=material, smooth=True)
+        tm = trimesh.Trimesh(vertices=np.asarray(mesh.vertices, dtype=np.float64), faces=faces, process=False)
+        normals = np.asarray(mesh.normals if mesh.normals is not None else tm.vertex_normals, dtype=np.float32)
+        # Per-vertex colours as the primitive's COLOR_0 (pyrender's from_trimesh drops them when a
+        # material is given), linearised: pyrender multiplies them in linear light, then applies 1/2.2.
+        rgba = np.ones((len(colors), 4), np.float32)
+        rgba[:, :3] = (np.asarray(colors, np.float32) / 255.0) ** 2.2
+        material = pr.MetallicRoughnessMaterial(metallicFactor=0.0, roughnessFactor=0.9, baseColorFactor=np.ones(4),
+                                                alphaMode="OPAQUE")
+        prim = pr.Primitive(positions=np.asarray(mesh.vertices, np.float32), normals=normals, color_0=rgba,
+                            indices=faces.astype(np.int32), material=material, mode=pr.constants.GLTF.TRIANGLES)
+        self._meshes[key] = pr.Mesh(primitives=[prim])
 
     # ------------------------------------------------------------------ rendering
     def _setup(self, objects, K, light_intensity, ambient, bg_color, light_dir_cam):
@@ -180,9 +209,34 @@ class Renderer:
             dep = None
         return RenderResult(col, dep, obj_masks, label)
 
-    def render_depth(self, key, R: np.ndarray, t: np.ndarray, K: np.ndarray) -> np.ndarray:
-        """(H, W) float32 z-depth in mm of one object alone (0 = background)."""
-        return self.render([(key, R, t)], K, color=False, depth=True).depth
+    def render_depth(self, key, R: np.ndarray, t: np.ndarray, K: np.ndarray, *, znear: float | None = None,
+                     zfar: float | None = None) -> np.ndarray:
+        """(H, W) float32 z-depth in mm of one object alone (0 = background).
+
+        ``znear`` / ``zfar`` (mm) replace the clipping planes for this call (planes tight around
+        the object give a finer depth quantisation). Back faces are culled.
+        """
+        if znear is None and zfar is None:
+            return self.render([(key, R, t)], K, color=False, depth=True).depth
+        saved = self.znear, self.zfar
+        try:
+            self.znear = saved[0] if znear is None else float(znear)
+            self.zfar = saved[1] if zfar is None else float(zfar)
+            return self.render([(key, R, t)], K, color=False, depth=True).depth
+        finally:
+            self.znear, self.zfar = saved
+
+    def is_alive(self) -> bool:
+        """Whether this renderer's GL context still works: pyrender's EGL back-end terminates
+        the display shared by every renderer of the process when any one is closed or
+        garbage-collected, which kills the others."""
+        if self._renderer is None:
+            return False
+        try:
+            self._renderer._platform.make_current()
+        except Exception:
+            return False
+        return True
 
     def close(self) -> None:
         if self._renderer is not None:

@@ -32,7 +32,7 @@ from bopbench.datasets.writer import (write_camera_json, write_depth_png, write_
                                       write_rgb, write_scene_camera, write_scene_gt, write_scene_gt_info,
                                       write_targets)
 
-GENERATOR_VERSION = "1"
+GENERATOR_VERSION = "2"
 DATASET_NAME = "synth"
 SPLIT = "test"
 # mm per raw depth unit in the depth PNGs (0.1 mm: up to 6.5 m fits 16 bits)
@@ -211,6 +211,8 @@ def _write_info(out: Path, seed: int, p: Preset, infos: dict, n_inst: int, n_ima
         f"{n_inst} annotated instances",
         f"- camera: {ss.WIDTH}x{ss.HEIGHT}, fx={ss.FX} fy={ss.FY} cx={ss.CX} cy={ss.CY}, "
         f"depth_scale={DEPTH_SCALE} mm/unit",
+        f"- views: elevation {ss.ELEVATION_DEG[0]:g}-{ss.ELEVATION_DEG[1]:g} deg, distance "
+        f"{ss.DISTANCE_MM[0]:g}-{ss.DISTANCE_MM[1]:g} mm, every object whole in the image",
         f"- depth noise: sigma = {ss.DEPTH_NOISE_COEF:g} * z^2 mm, holes at depth edges, on dark surfaces "
         f"and speckles; range {ss.DEPTH_RANGE_MM[0]:g}-{ss.DEPTH_RANGE_MM[1]:g} mm",
         "", "## Objects (mm)", "",

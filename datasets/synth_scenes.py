@@ -2,7 +2,7 @@
 
 World frame: the table is the plane z = 0 (mm), z up. Objects rest on it in one of their
 stable poses (``SynthObject.rest_rotations``) with a random yaw, packed close together so that
-they occlude each other from oblique views. Cameras look down at the clutter from 30-70 deg of
+they occlude each other from oblique views. Cameras look down at the clutter from 20-60 deg of
 elevation and 500-900 mm away, in the OpenCV camera frame (x right, y down, z forward);
 ``x_cam = R_w2c @ x_world + t_w2c``.
 
@@ -28,9 +28,11 @@ from bopbench.datasets.types import GTInfo, GTInstance
 WIDTH, HEIGHT = 640, 480
 FX, FY, CX, CY = 572.4114, 573.5704, 325.2611, 242.0490
 # Camera placement ranges.
-ELEVATION_DEG = (30.0, 70.0)
+ELEVATION_DEG = (20.0, 60.0)
 DISTANCE_MM = (500.0, 900.0)
 ROLL_DEG = 8.0
+# Colour of what lies beyond the table (low views see past its far edge): a dim wall, no depth.
+WALL_RGB = (78, 80, 86)
 # Every object is seen whole: its projection stays this many px inside the image (BOP's
 # px_count_all and bbox_obj then need no rendering beyond the image border). A view that
 # breaks this is redrawn; after VIEW_REDRAWS redraws the last one backs off along its ray.
@@ -427,7 +429,7 @@ def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray
     # colour + depth with the table; silhouettes and the visible-label map of the objects alone
     # (the table lies below every object, so it never hides one from a camera above it)
     res = renderer.render(objects + [(table_key, view.R_w2c, view.t_w2c)], K, color=True, depth=True,
-                          masks=False, bg_color=(0, 0, 0), **light)
+                          masks=False, bg_color=WALL_RGB, **light)
     masks, label = _silhouettes(renderer, objects, [p.hull_world for p in placements], view, K)
     masks_visib = [label == i for i in range(len(placements))]
     rgb = noisy_rgb(res.color, view, rng)

@@ -18,7 +18,7 @@ from bopbench.core.errors import DataError
 from .pose_error import ModelPoints, model_points, mspd_batch, mssd_batch, sphere_projections_overlap
 from .settings import EvalSettings
 from .symmetries import symmetry_transforms
-from .vsd_render import PoseDistances
+from .vsd_render import PoseDistances, bbox_corners, two_sided
 
 
 @dataclass(frozen=True)
@@ -29,6 +29,7 @@ class ObjectModel:
     points: ModelPoints
     syms: np.ndarray
     diameter: float
+    corners: np.ndarray  # (8, 3) mm, the model's axis-aligned box (VSD clipping planes)
 
 
 def object_models(dataset, obj_ids, settings: EvalSettings) -> dict[int, ObjectModel]:
@@ -38,7 +39,8 @@ def object_models(dataset, obj_ids, settings: EvalSettings) -> dict[int, ObjectM
         info = dataset.objects[oid]
         mesh = dataset.model_eval(oid)
         out[oid] = ObjectModel(oid, model_points(mesh.vertices),
-                               symmetry_transforms(info, settings.max_sym_disc_step), float(info.diameter))
+                               symmetry_transforms(info, settings.max_sym_disc_step), float(info.diameter),
+                               bbox_corners(mesh.vertices))
     return out
 
 
@@ -107,8 +109,9 @@ def image_errors(job: ImageJob, dataset, models: dict[int, ObjectModel], metrics
     """Compute the errors of ``job``'s estimates for ``metrics`` (subset of vsd, mssd, mspd).
 
     ``renderer_for(width, height)`` returns a :class:`bopbench.core.renderer.Renderer` of that
-    size (e.g. :func:`bopbench.core.renderer.get_renderer`); needed only for VSD. The
-    ``models_eval`` meshes are added to it under :func:`mesh_key` keys.
+    size (:func:`bopbench.evaluation.vsd_render.vsd_renderer` for the toolkit's depth); needed
+    only for VSD. The
+    ``models_eval`` meshes are added to it (two-sided) under :func:`mesh_key` keys.
     """
     sid, iid = job.scene_id, job.im_id
     gts = dataset.gt(sid, iid)
@@ -173,8 +176,9 @@ def _vsd_errors(err, ei, gi, job, R_g, t_g, K, dataset, models, settings, render
             cache = PoseDistances(renderer, K, depth)
         key = mesh_key(dataset, model.obj_id)
         if not renderer.has_mesh(key):
-            renderer.add_mesh(key, dataset.model_eval(model.obj_id))
-        r_e = cache.get(("est", e), key, job.R[e], job.t[e])
-        r_g = cache.get(("gt", g), key, R_g[g], t_g[g])
+            renderer.add_mesh(key, two_sided(dataset.model_eval(model.obj_id)))
+        corners = model.corners
+        r_e = cache.get(("est", e), key, job.R[e], job.t[e], corners)
+        r_g = cache.get(("gt", g), key, R_g[g], t_g[g], corners)
         err[e, g] = cache.vsd(r_e, r_g, delta, taus, model.diameter)
     return 0 if cache is None else cache.n_renders

@@ -332,23 +332,30 @@ def sphere_projections_overlap(radius: float, t_a: np.ndarray, t_b: np.ndarray) 
 
 def vsd(R_e: np.ndarray, t_e: np.ndarray, R_g: np.ndarray, t_g: np.ndarray,
         depth_test_mm: np.ndarray, K: np.ndarray, delta: float, taus, renderer, key,
-        diameter: float | None, visib_mode: str = "bop19") -> np.ndarray:
+        diameter: float | None, visib_mode: str = "bop19", model_pts: np.ndarray | None = None) -> np.ndarray:
     """Visible Surface Discrepancy of one pose pair (step cost).
 
     Renders the model ``key`` (already added to ``renderer``, a
-    :class:`bopbench.core.renderer.Renderer` of the image size) at both poses, converts the
-    depths to distance images and evaluates :func:`vsd_from_dist` on their joint bounding box.
+    :class:`bopbench.core.renderer.Renderer` of the image size; use
+    :func:`bopbench.evaluation.vsd_render.vsd_renderer` for the toolkit's exact depth) at both
+    poses, converts the depths to distance images and evaluates :func:`vsd_from_dist` on their
+    joint bounding box.
 
     Args:
         depth_test_mm: (H, W) float32 test depth, mm (0 = missing).
         delta: visibility tolerance, mm (BOP: 15, ITODD 5). taus: (T,) tolerances, fractions
             of ``diameter`` (BOP19: 0.05..0.5) or mm when ``diameter`` is None.
+        model_pts: (N, 3) model vertices (mm); when given, the clipping planes are set tight
+            around their box at each pose, as the toolkit renders (finer depth).
     Returns:
         (T,) float64 errors in [0, 1].
     """
+    from .vsd_render import bbox_corners, render_depth_tight
+
     K = np.asarray(K, dtype=np.float64)
-    d_e = renderer.render_depth(key, np.asarray(R_e, float), np.asarray(t_e, float).reshape(3), K)
-    d_g = renderer.render_depth(key, np.asarray(R_g, float), np.asarray(t_g, float).reshape(3), K)
+    corners = None if model_pts is None else bbox_corners(np.asarray(model_pts))
+    d_e = render_depth_tight(renderer, key, R_e, t_e, K, corners)
+    d_g = render_depth_tight(renderer, key, R_g, t_g, K, corners)
     box = union_box(nonzero_box(d_e), nonzero_box(d_g))
     if box is None:
         return np.ones(len(np.atleast_1d(taus)))

@@ -31,7 +31,7 @@ class EvalTask:
 
 
 class _Context:
-    """Per-process state: dataset, object models, renderers by image size."""
+    """Per-process state: dataset, object models (renderers: :func:`get_vsd_renderer`)."""
 
     def __init__(self, task: EvalTask, dataset=None):
         if dataset is None:
@@ -41,15 +41,11 @@ class _Context:
         self.task = task
         self.dataset = dataset
         self.models = object_models(dataset, task.obj_ids, task.settings)
-        self._renderers: dict = {}
 
     def renderer_for(self, width: int, height: int):
-        key = (int(width), int(height))
-        if key not in self._renderers:
-            from bopbench.core.renderer import Renderer
+        from .vsd_render import get_vsd_renderer
 
-            self._renderers[key] = Renderer(width, height)
-        return self._renderers[key]
+        return get_vsd_renderer(width, height)
 
     def run(self, job: ImageJob) -> ImageErrors:
         try:
@@ -62,9 +58,8 @@ class _Context:
                                f"{type(exc).__name__}: {exc}") from exc
 
     def close(self) -> None:
-        for r in self._renderers.values():
-            r.close()
-        self._renderers.clear()
+        """Nothing to release: renderers are per-thread and live as long as the process
+        (see :func:`bopbench.evaluation.vsd_render.get_vsd_renderer`)."""
 
 
 _WORKER: _Context | None = None  # set in pool worker processes only

@@ -8,11 +8,93 @@ it both renders are empty, so those pixels count in no mask.
 """
 from __future__ import annotations
 
+import threading
 from collections.abc import Hashable
 
 import numpy as np
 
 from .pose_error import depth_to_dist, nonzero_box, union_box, vsd_from_dist
+
+# Smallest near plane (mm) used when a pose puts part of the model's box behind the camera.
+MIN_ZNEAR_MM = 1.0
+
+
+def vsd_renderer(width: int, height: int):
+    """A new :class:`bopbench.core.renderer.Renderer` whose depth equals the BOP toolkit's vispy
+    renderer: one sample per pixel at its centre (no multisampling) and a 16-bit z-buffer."""
+    from bopbench.core.renderer import Renderer
+
+    return Renderer(width, height, msaa=False, depth_bits=16)
+
+
+_local = threading.local()
+_DEAD: list = []
+
+
+def get_vsd_renderer(width: int, height: int):
+    """:func:`vsd_renderer` of this size, cached per thread and kept for the life of the process.
+
+    Kept, not closed: closing a pyrender EGL renderer terminates the shared EGL display and so
+    breaks every other live renderer of the process; reusing one also saves its set-up and the
+    upload of meshes already added (keys name the dataset and object). A cached renderer killed
+    that way by someone else's renderer is replaced."""
+    cache = getattr(_local, "renderers", None)
+    if cache is None:
+        cache = _local.renderers = {}
+    key = (int(width), int(height))
+    ren = cache.get(key)
+    if ren is None or not ren.is_alive():  # another renderer's close() ended the EGL display
+        if ren is not None:
+            _DEAD.append(ren)  # never collected: its finaliser would act on the new context
+        ren = cache[key] = vsd_renderer(*key)
+    return ren
+
+
+def bbox_corners(pts: np.ndarray) -> np.ndarray:
+    """(8, 3) float64 corners of the axis-aligned box of (N, 3) model points (mm)."""
+    lo, hi = np.min(pts, axis=0).astype(np.float64), np.max(pts, axis=0).astype(np.float64)
+    return np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+
+
+def clip_planes(corners: np.ndarray, R: np.ndarray, t: np.ndarray) -> tuple[float, float]:
+    """Near / far planes (mm) tight around the model box at pose (R, t), as the toolkit sets them.
+
+    The toolkit computes them from the float32 view matrix: ``z = float32(R[2]) . c + float32(t_z)``
+    over the 8 corners ``c``. A near plane below :data:`MIN_ZNEAR_MM` (model box behind the
+    camera) is raised to it.
+    """
+    r2 = np.asarray(R, dtype=np.float64).reshape(3, 3)[2].astype(np.float32).astype(np.float64)
+    tz = np.float64(np.float32(np.asarray(t, dtype=np.float64).reshape(3)[2]))
+    z = corners @ r2 + tz
+    near, far = float(z.min()), float(z.max())
+    near = max(near, MIN_ZNEAR_MM)
+    return near, max(far, near * (1 + 1e-6) + 1e-3)
+
+
+def two_sided(mesh):
+    """``mesh`` with every face also listed in reverse winding.
+
+    The renderer culls back faces; the BOP toolkit draws every face. With both windings, one
+    copy of each triangle faces the camera whatever its orientation, so the depth equals the
+    toolkit's (meshes with inconsistent or open winding render the same), and each triangle is
+    still rasterised once."""
+    from bopbench.core.mesh import Mesh
+
+    f = np.asarray(mesh.faces)
+    return Mesh(mesh.vertices, np.concatenate([f, f[:, ::-1]]).astype(f.dtype), mesh.vertex_colors, mesh.normals)
+
+
+def render_depth_tight(renderer, key: Hashable, R: np.ndarray, t: np.ndarray, K: np.ndarray,
+                       corners: np.ndarray | None) -> np.ndarray:
+    """(H, W) float32 depth (mm) of mesh ``key`` at (R, t), the way the BOP toolkit renders VSD
+    depth: clipping planes tight around the model box (``corners``; renderer defaults if None).
+    Add the mesh with :func:`two_sided` to draw back faces as the toolkit does."""
+    R = np.asarray(R, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64).reshape(3)
+    if corners is None:
+        return renderer.render_depth(key, R, t, K)
+    near, far = clip_planes(corners, R, t)
+    return renderer.render_depth(key, R, t, K, znear=near, zfar=far)
 
 
 class PoseDistances:
@@ -40,11 +122,13 @@ class PoseDistances:
             self._dist_test = depth_to_dist(self.depth_test, self.K)
         return self._dist_test
 
-    def get(self, pose_id: Hashable, key: Hashable, R: np.ndarray, t: np.ndarray):
-        """``(box, dist_crop)`` of the renderer's mesh ``key`` at (R, t mm); box None if empty."""
+    def get(self, pose_id: Hashable, key: Hashable, R: np.ndarray, t: np.ndarray, corners: np.ndarray | None = None):
+        """``(box, dist_crop)`` of the renderer's mesh ``key`` at (R, t mm); box None if empty.
+
+        ``corners``: (8, 3) model box (see :func:`render_depth_tight`)."""
         hit = self._cache.get(pose_id)
         if hit is None:
-            depth = self.renderer.render_depth(key, R, np.asarray(t, dtype=np.float64).reshape(3), self.K)
+            depth = render_depth_tight(self.renderer, key, R, t, self.K, corners)
             self.n_renders += 1
             box = nonzero_box(depth)
             crop = None

@@ -29,7 +29,7 @@ from pathlib import Path
 from bopbench.core.errors import BopbenchError, ConfigError, DataError
 
 # Segmenters compared by `bopbench bench` on the synthetic dataset: each alone and their union.
-BENCH_SYNTH_SEGMENTERS = ("tight", "bloated")
+BENCH_SYNTH_SEGMENTERS = ("tight", "bloated", "noisy")
 # Config used by `bopbench bench` on the synthetic dataset (fits a few minutes on 2 cores).
 BENCH_SYNTH_PRESET = "freezev2-fast"
 
@@ -115,6 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--synth-root", type=Path, default=Path("./data/synth-default"),
                    help="where the synthetic dataset lives (SYNTH_ROOT/synth)")
     p.add_argument("--synth-preset", choices=("tiny", "default"), default="default")
+    p.add_argument("--no-report", action="store_true", help="do not build the HTML report after the table")
     _add_run_options(p, bench=True)
 
     p = sub.add_parser("cache", help="inspect or clear the cache", description="Inspect or clear the node cache.")
@@ -175,10 +176,12 @@ def _options(a, dataset: str, bop_root: Path, ensembles):
                       scheduler=a.scheduler, threads=a.threads, progress=not a.no_progress)
 
 
-def _execute(opts, allow_failures: bool) -> int:
-    from bopbench.pipelines.run import failure_summary, results_table, run_benchmark
+def _execute(opts, allow_failures: bool) -> tuple[int, object]:
+    """Run, print the table, the CSV paths and the failures; ``(exit status, RunResult)``."""
+    from bopbench.pipelines import run as run_mod
+    from bopbench.pipelines.run import failure_summary, results_table
 
-    run = run_benchmark(opts)
+    run = run_mod.run_benchmark(opts)
     print()
     print(results_table(run))
     for r in run.results:
@@ -196,22 +199,35 @@ def _execute(opts, allow_failures: bool) -> int:
         print(f"\ntracked: parent run {run.parent_run_id} in {opts.tracking_uri or default_tracking_uri(opts.out_dir)}")
     if run.n_failed and not allow_failures:
         print(f"{run.n_failed} image(s) failed; exit 1 (use --allow-failures to accept)", file=sys.stderr)
-        return 1
+        return 1, run
     if any(r.errors for r in run.results) or run.tracking_error:
-        return 1
-    return 0
+        return 1, run
+    return 0, run
 
 
 def cmd_run(a) -> int:
     from bopbench.pipelines.run import parse_ensembles
 
     ens = parse_ensembles(a.segmentation, a.ensembles)
-    return _execute(_options(a, a.dataset, a.bop_root, ens), a.allow_failures)
+    return _execute(_options(a, a.dataset, a.bop_root, ens), a.allow_failures)[0]
+
+
+def _bench_ensembles(a, default: tuple[str, ...] | None) -> list[tuple[str, ...]]:
+    """``--ensembles`` as given; ``--segmentation a,b`` (or the default) → a alone, b alone, a+b."""
+    from bopbench.pipelines.run import parse_ensembles
+
+    if a.ensembles:
+        return parse_ensembles(None, a.ensembles)
+    names = parse_ensembles(a.segmentation, None)[0] if a.segmentation else default
+    if not names:
+        raise ConfigError(f"bench --dataset {a.dataset}: give the segmenters, e.g. --segmentation cnos,sam6d "
+                          "(make bench DATASET=... SEGMENTATION=cnos,sam6d)")
+    return [(s,) for s in names] + ([tuple(names)] if len(names) > 1 else [])
 
 
 def cmd_bench(a) -> int:
+    """The ensemble comparison: each segmenter alone and their union, the table, then the report."""
     from bopbench.pipelines.config import list_presets
-    from bopbench.pipelines.run import parse_ensembles
 
     if a.dataset == "synth":
         root = a.synth_root
@@ -220,10 +236,7 @@ def cmd_bench(a) -> int:
 
             print(f"generating the synthetic dataset ({a.synth_preset} preset) in {root / 'synth'} ...", flush=True)
             generate(root, seed=0, preset=a.synth_preset)
-        if a.segmentation or a.ensembles:
-            ens = parse_ensembles(a.segmentation, a.ensembles)
-        else:
-            ens = [(s,) for s in BENCH_SYNTH_SEGMENTERS] + [tuple(BENCH_SYNTH_SEGMENTERS)]
+        ens = _bench_ensembles(a, BENCH_SYNTH_SEGMENTERS)
         if a.config is None and BENCH_SYNTH_PRESET in list_presets():
             a.config = BENCH_SYNTH_PRESET
     else:
@@ -235,15 +248,25 @@ def cmd_bench(a) -> int:
                 f"unpack it into {root.resolve()}/{a.dataset}/; put the default detections (same page, "
                 f"'default detections') as {root}/detections/<segmenter>/<segmenter>_{a.dataset}-test*.json; "
                 f"or set BOP_ROOT=... (make bench BOP_ROOT=/data/bop DATASET={a.dataset} SEGMENTATION=cnos,sam6d)")
-        if not (a.segmentation or a.ensembles):
-            raise ConfigError(f"bench --dataset {a.dataset}: give the segmenters, e.g. --segmentation cnos,sam6d "
-                              "(make bench SEGMENTATION=cnos,sam6d)")
-        base = parse_ensembles(a.segmentation, a.ensembles)
-        ens = base
-        if a.segmentation and len(base) == 1 and len(base[0]) > 1:
-            ens = [(s,) for s in base[0]] + base  # each alone and their union
+        ens = _bench_ensembles(a, None)
     opts = _options(a, a.dataset, root, ens)
-    return _execute(opts, a.allow_failures)
+    print(f"bench: {a.dataset} ({root / a.dataset}), config {opts.cfg.name}, ensembles "
+          f"{', '.join('+'.join(e) for e in ens)}", flush=True)
+    rc, run = _execute(opts, a.allow_failures)
+    if opts.track and run.parent_run_id and not a.no_report:
+        from bopbench.pipelines.tracking import default_tracking_uri
+
+        try:
+            from bopbench.reports.build import build_report
+
+            path = build_report(opts.tracking_uri or default_tracking_uri(opts.out_dir), opts.experiment,
+                                run.parent_run_id, out_dir=Path(opts.out_dir) / "report", dataset_root=root)
+            print(f"report: {Path(path).resolve()}  (all tracked runs: make report; MLflow UI: make ui)")
+        except Exception as exc:  # the table, CSVs and tracked runs are there already
+            print(f"report failed ({type(exc).__name__}: {exc}); the runs are tracked, retry with `make report`",
+                  file=sys.stderr)
+            rc = rc or 1
+    return rc
 
 
 def cmd_eval(a) -> int:
@@ -298,7 +321,7 @@ def cmd_report(a) -> int:
     uri = a.tracking_uri or os.environ.get("MLFLOW_TRACKING_URI") or f"sqlite:///{Path('out/mlflow.db').resolve()}"
     path = build_report(uri, a.experiment, a.runs, out_dir=a.out, dataset_root=a.dataset_root,
                         overlay_run=a.overlay_run, n_overlays=a.overlays)
-    print(f"wrote {path}")
+    print(f"wrote {path} (open {path.resolve().as_uri()})")
     return 0
 
 

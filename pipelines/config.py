@@ -34,6 +34,9 @@ _VALID_CHOICES = {
     "matching.score": ("feature", "inliers"),
     "refinement.score": ("feature", "inliers"),
     "query.view_weight": ("cosine", "uniform"),
+    "query.vis_rotations": (1, 2, 4),
+    "target.vis_rotations": (1, 2, 4),
+    "refinement.icp_method": ("point_to_plane", "point_to_point"),
 }
 
 
@@ -102,7 +105,7 @@ def _coerce(value: object, tp: object, key: str, source: str) -> object:
 def _check_choice(key: str, value: object, source: str) -> None:
     choices = _VALID_CHOICES.get(key)
     if choices is not None and value not in choices:
-        raise ConfigError(f"{source} [{key}]: {value!r} is not one of {', '.join(choices)}")
+        raise ConfigError(f"{source} [{key}]: {value!r} is not one of {', '.join(str(c) for c in choices)}")
 
 
 def _apply_flat(cfg: MethodConfig, flat: dict[str, object], source: str) -> MethodConfig:

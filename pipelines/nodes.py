@@ -67,6 +67,43 @@ def memo(key: tuple, build):
         return _memo.setdefault(key, value)
 
 
+_pin_lock = threading.Lock()
+_pinned: dict[str, object] = {}
+
+
+def pin_threads() -> None:
+    """Run the stages single-threaded inside (torch intra-op, BLAS, OpenMP), once per process.
+
+    Parallelism comes from the scheduler (threads or worker processes running nodes side by
+    side), and results do not depend on the scheduler: with one library thread the floating
+    point reductions happen in the same order everywhere, so the threaded scheduler, a
+    LocalCluster and a remote cluster write bit-identical CSVs.
+    """
+    if _pinned:
+        return
+    with _pin_lock:
+        if _pinned:
+            return
+        import torch
+        from threadpoolctl import threadpool_limits
+
+        _pinned["torch"] = torch.get_num_threads()
+        torch.set_num_threads(1)
+        _pinned["limits"] = threadpool_limits(limits=1)
+
+
+def unpin_threads() -> None:
+    """Undo :func:`pin_threads` in this process (the driver, after a threaded run)."""
+    with _pin_lock:
+        if not _pinned:
+            return
+        import torch
+
+        torch.set_num_threads(int(_pinned.pop("torch")))
+        _pinned.pop("limits").restore_original_limits()
+        _pinned.clear()
+
+
 _lru_lock = threading.Lock()
 _lru: "collections.OrderedDict[tuple, object]" = collections.OrderedDict()
 LRU_SIZE = 16
@@ -272,6 +309,7 @@ def candidate_seed(seed: int, candidate_digest: str) -> int:
 
 def _run(ctx: NodeContext, key: str, stage: str, unit, deps, body) -> dict:
     """Common node skeleton: cache hit / upstream failure / run + store / failure record."""
+    pin_threads()
     cache = ctx.cache
     if cache.has(key):
         meta = cache.meta(key)

@@ -80,6 +80,11 @@ class EnsembleResult:
     image_times: dict[tuple[int, int], float]
     run_id: str | None = None
     errors: list[str] = dataclasses.field(default_factory=list)
+    image_keys: dict = dataclasses.field(default_factory=dict, repr=False)  # image → dag.ImageKeys | failure
+
+    def node_keys(self, stage: str) -> set[str]:
+        """The keys of this ensemble's nodes of one online stage (over its images)."""
+        return {k for ik in self.image_keys.values() if not isinstance(ik, str) for k in ik.online()[stage]}
 
 
 @dataclasses.dataclass
@@ -383,7 +388,8 @@ def _collect(opts, ds, cache, ens, images, n_all, keys, ing_keys, q_keys, seg_ti
                     "wall_seconds_online": wall.get("online", 0.0),
                     "wall_seconds_query_caching": wall.get("query_caching", 0.0)})
 
-    res = EnsembleResult(ens, label, out, csv_path, len(images), len(estimates), failed, skipped, None, metrics, times)
+    res = EnsembleResult(ens, label, out, csv_path, len(images), len(estimates), failed, skipped, None, metrics, times,
+                         image_keys=dict(keys))
     if opts.evaluate:
         try:
             ev = _evaluate(ds, estimates, opts, images, n_all)

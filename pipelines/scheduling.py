@@ -85,6 +85,9 @@ class Executor:
         return self
 
     def __exit__(self, *exc) -> None:
+        from bopbench.pipelines.nodes import unpin_threads
+
+        unpin_threads()  # nodes of the threaded scheduler ran in this process
         with contextlib.suppress(Exception):
             if self._client is not None:
                 self._client.close()

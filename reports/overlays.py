@@ -331,7 +331,7 @@ def overlays_html(overlays: OverlaySet) -> str:
             mssd = MISSING if e.mssd_mm is None else f"{e.mssd_mm:.1f}"
             cls = {"good": "pos", "fair": "", "bad": "neg"}[e.quality]
             inst = MISSING if e.gt_inst is None else str(e.gt_inst)
-            rows.append(f"<tr><td>{e.obj_id}</td><td class='num'>{e.score:.3f}</td><td class='num {cls}'>{mssd}</td>"
+            rows.append(f"<tr><td>{e.obj_id}</td><td class='num'>{e.score:.3g}</td><td class='num {cls}'>{mssd}</td>"
                         f"<td class='num'>{rel}</td><td class='num'>{inst}</td></tr>")
         n_good = sum(e.quality == "good" for e in img.estimates)
         parts.append(

@@ -81,6 +81,7 @@ def scatter_data(runs: list[RunRecord]) -> ScatterData:
     """Place every run with both a score and a speed; one panel per (dataset, task).
 
     Runs lacking AR/AP or FPS (and ``mean_time``) are listed in ``unplotted``, not dropped silently.
+    Each point's hover names its config and the params that differ between the runs.
     """
     labels = unique_labels(runs)
     keys = varying_params(runs)

@@ -43,6 +43,7 @@ class QueryConfig:
     # descriptor computed on that view's visible surface only (as a target sees it; FPFH is not robust
     # to the missing far side); "model": one descriptor on the whole-model cloud (as the paper does with GeDi)
     geo_source: str = "views"
+    vis_rotations: int = 1  # 1 (paper) | 2 | 4: average each view's visual map over 90-degree rotations (= target.vis_rotations)
 
 
 @dataclass(frozen=True)

@@ -42,7 +42,7 @@ from .backends.base import GeometricBackend, VisualBackend
 from .backends.pointcloud import estimate_normals, subsample_indices, voxel_support
 from .config import QueryConfig
 from .fusion import PCABasis, fit_pca, fused_features
-from .target_features import crop_square, image_to_crop, square_box
+from .target_features import crop_square, image_to_crop, rotation_averaged_features, square_box
 
 
 @dataclass(frozen=True, eq=False)
@@ -229,29 +229,17 @@ def query_features(
     voxel = cfg.geo_voxel_rel * d
     normal_radius = cfg.normal_radius_rel * d
     radii = np.asarray([s * d for s in cfg.geo_scales], dtype=np.float32)
-    geo_acc = [np.zeros((n_raw, geometric.dim), np.float64) for _ in radii] if from_views else []
     t_geo = 0.0
     acc = np.zeros((n_raw, visual.dim), np.float64)
     wsum = np.zeros(n_raw, np.float64)
     counts = np.zeros(n_raw, np.int32)
     t_render = t_visual = 0.0
-    pending: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []  # crop, idx, xy, w
     n_views = 0
 
-    def flush() -> None:
-        nonlocal t_visual
-        if not pending:
-            return
-        ta = time.perf_counter()
-        fmap = visual.dense_features(np.stack([p[0] for p in pending]))
-        feats = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [p[2] for p in pending])
-        for (_, idx, _, w), fv in zip(pending, feats):
-            acc[idx] += w[:, None] * fv
-            wsum[idx] += w
-            counts[idx] += 1
-        pending.clear()
-        t_visual += time.perf_counter() - ta
-
+    # Render every view first, then run the backbone and the geometric backend: interleaving
+    # EGL rendering with OpenMP/torch calls makes the first parallel call after each render
+    # wait ~0.1 s for its thread pool on a loaded CPU.
+    views: list[dict] = []
     for direction in viewpoints(cfg.icosphere_subdivisions):
         R, t = look_at(centre, direction, dist)
         ta = time.perf_counter()
@@ -277,20 +265,27 @@ def query_features(
             w = np.abs(np.einsum("ij,ij->i", nrm_raw[idx] @ R.T, ray))
         else:
             w = np.ones(len(idx))
-        if from_views:
+        box = square_box(obj_mask)
+        view = dict(crop=crop_square(out.color, box, cfg.crop_size), idx=idx, w=w,
+                    xy=image_to_crop(uv[idx], box, cfg.crop_size))
+        if from_views:  # the view's visible surface, voxelised like a target's depth cloud (camera frame)
             tg = time.perf_counter()
             vpts, _ = depth_to_points(depth, K, obj_mask)
-            support = vpts[voxel_support(vpts, voxel)]
-            sup_n = estimate_normals(support, normal_radius, towards=np.zeros(3))
-            for s_i, r in enumerate(radii):
-                geo_acc[s_i][idx] += w[:, None] * geometric.describe(support, sup_n, pc[idx], float(r))
+            view.update(support=vpts[voxel_support(vpts, voxel)], pc=pc[idx])
             t_geo += time.perf_counter() - tg
-        box = square_box(obj_mask)
-        crop = crop_square(out.color, box, cfg.crop_size)
-        pending.append((crop, idx, image_to_crop(uv[idx], box, cfg.crop_size), w))
-        if len(pending) >= cfg.n_views_batch:
-            flush()
-    flush()
+        views.append(view)
+
+    ta = time.perf_counter()
+    for b in range(0, len(views), max(1, int(cfg.n_views_batch))):
+        batch = views[b : b + max(1, int(cfg.n_views_batch))]
+        fmap = rotation_averaged_features(visual, np.stack([v["crop"] for v in batch]), int(cfg.vis_rotations))
+        feats = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [v["xy"] for v in batch])
+        for v, fv in zip(batch, feats):
+            acc[v["idx"]] += v["w"][:, None] * fv
+            wsum[v["idx"]] += v["w"]
+            counts[v["idx"]] += 1
+            del v["crop"]
+    t_visual += time.perf_counter() - ta
 
     # ---- P_Q: points seen in >= V views
     seen = np.nonzero((counts >= cfg.min_views) & (wsum > 0))[0]
@@ -306,6 +301,17 @@ def query_features(
     # ---- geometric descriptors from the voxelised raw cloud
     tg = time.perf_counter()
     if from_views:
+        keep_set = np.zeros(n_raw, bool)
+        keep_set[keep] = True
+        geo_acc = [np.zeros((n_raw, geometric.dim), np.float64) for _ in radii]
+        for v in views:
+            sel = keep_set[v["idx"]]  # descriptors only where needed
+            if not sel.any():
+                continue
+            sup_n = estimate_normals(v["support"], normal_radius, towards=np.zeros(3))
+            for s_i, r in enumerate(radii):
+                geo_acc[s_i][v["idx"][sel]] += v["w"][sel, None] * geometric.describe(
+                    v["support"], sup_n, v["pc"][sel], float(r))
         f_geo = [(a[keep] / wsum[keep, None]).astype(np.float32) for a in geo_acc]
     else:
         sup_idx = voxel_support(pts_raw, voxel)

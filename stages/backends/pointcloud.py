@@ -62,7 +62,12 @@ def voxel_support(points: np.ndarray, voxel_mm: float) -> np.ndarray:
     if len(pts) == 0:
         return np.zeros(0, np.int64)
     keys = np.floor(pts / float(voxel_mm)).astype(np.int64)
-    _, inv = np.unique(keys, axis=0, return_inverse=True)
+    keys -= keys.min(axis=0)
+    span = keys.max(axis=0) + 1
+    if float(span[0]) * float(span[1]) * float(span[2]) < 2.0**62:  # one int64 key per voxel (fast 1-D unique)
+        _, inv = np.unique((keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2], return_inverse=True)
+    else:
+        _, inv = np.unique(keys, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     n_vox = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=n_vox).astype(np.float64)

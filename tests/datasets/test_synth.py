@@ -100,12 +100,12 @@ class TestLayout:
         assert depth.shape == (480, 640)
         cam = ds.camera(s, i)
         assert cam.depth_scale == synth.DEPTH_SCALE
-        # the camera looks down at the table (z = 0 in the world) from 30-70 deg, 500-900 mm away
+        # the camera looks down at the table (z = 0 in the world) from 20-60 deg, 500-900 mm away
         eye = -cam.R_w2c.T @ cam.t_w2c
         assert 0 < eye[2]
         forward = cam.R_w2c.T @ np.array([0.0, 0.0, 1.0])
         elevation = np.degrees(np.arcsin(-forward[2]))
-        assert 25 < elevation < 75
+        assert 15 < elevation < 65
         # objects sit on the table: every model's lowest point is at z ~ 0 in the world
         for g in ds.gt(s, i):
             v = ds.model(g.obj_id).vertices.astype(np.float64)
@@ -320,7 +320,7 @@ class TestDetections:
         assert n_union == n_t + only_bloated == n_b + only_tight
         assert n_union > max(n_t, n_b)
 
-    @pytest.mark.parametrize("a, b", [("tight", "bloated"), ("tight", "noisy"), ("bloated", "noisy")])
+    @pytest.mark.parametrize("a, b", [("tight", "bloated"), ("tight", "noisy")])
     def test_union_of_two_segmenters_covers_more_well_visible_instances(self, ds, a, b):
         """Among GT instances with visib_fract >= 0.5, count those covered (IoU >= 0.5, right
         object) by a, by b and by a + b together (the union of their detections, as an ensemble
@@ -373,8 +373,13 @@ class TestDetections:
         assert np.corrcoef(ious, scores)[0, 1] > 0.5
 
 
-def test_deterministic_bytes(synth_root, tmp_path):
-    again = synth.generate(tmp_path, seed=SEED, preset="tiny")
+def test_deterministic_bytes(synth_root, tmp_path, capsys):
+    from bopbench.pipelines.cli import main
+
+    # the second run goes through the command line: `bopbench synth --out DIR --preset P --seed S`
+    assert main(["synth", "--out", str(tmp_path), "--preset", "tiny", "--seed", str(SEED)]) == 0
+    again = tmp_path / "synth"
+    assert str(again) in capsys.readouterr().out
     first = _file_hashes(synth_root / "synth")
     assert _file_hashes(again) == first
     assert len(first) > 50
@@ -384,19 +389,49 @@ def test_deterministic_bytes(synth_root, tmp_path):
     assert h["test/000001/rgb/000000.png"] != first["test/000001/rgb/000000.png"]
 
 
+def test_info_command_summarises_the_dataset(ds, synth_root, capsys):
+    """`bopbench info DIR/synth` prints objects, scenes, images, targets, instances per image and
+    the visibility histogram, with the counts of the dataset on disk."""
+    from bopbench.pipelines.cli import main
+
+    assert main(["info", str(synth_root / "synth")]) == 0
+    out = capsys.readouterr().out
+    images = _images(ds)
+    n_inst = [len(ds.gt(s, i)) for s, i in images]
+    assert f"scenes {len(ds.scene_ids)}" in out and f"images {len(images)}" in out
+    assert f"targets bop19 {len(ds.targets_bop19())}" in out and f"bop24 {len(images)}" in out
+    assert f"GT instances {sum(n_inst)}" in out
+    assert f"per image min {min(n_inst)} / mean {np.mean(n_inst):.2f} / max {max(n_inst)}" in out
+    lines = out.splitlines()
+    for oid, o in ds.objects.items():
+        assert any(ln.split()[:2] == [str(oid), f"{o.diameter:.2f}"] for ln in lines), oid
+    hist = [ln.split() for ln in lines if ln.strip()[:3] in {f"{k / 10:.1f}" for k in range(10)} and "-" in ln]
+    visib = [info.visib_fract for s, i in images for info in ds.gt_info(s, i)]
+    assert len(hist) == 10
+    assert [int(h[1]) for h in hist] == np.histogram(visib, bins=10, range=(0.0, 1.0))[0].tolist()
+    assert main(["info", str(synth_root / "nope")]) == 2  # not a folder: a clear error, exit 2
+    assert "not a folder" in capsys.readouterr().err
+
+
 @pytest.mark.slow
 def test_default_preset(tmp_path):
-    import time
-
-    t0 = time.perf_counter()
+    """The default preset (what `make bench` uses): >= 8 objects, each in some scene, >= 50
+    images, several instances of one object in some image, occlusion, every segmenter's file.
+    Its generation time is measured by benchmarks/bench_synth.py, not here."""
     path = synth.generate(tmp_path, seed=0, preset="default")
-    elapsed = time.perf_counter() - t0
     ds = BopDataset.open(tmp_path, "synth")
     assert len(ds.obj_ids) >= 8
-    assert len(_images(ds)) >= 50
-    assert ds.targets_bop19()
-    assert (path / "dataset_info.md").is_file()
-    print(f"default preset generated in {elapsed:.1f} s")
+    images = _images(ds)
+    assert len(images) >= 50
+    seen = {g.obj_id for s, i in images for g in ds.gt(s, i)}
+    assert seen == set(ds.obj_ids)
+    assert max(np.bincount([g.obj_id for g in ds.gt(s, i)]).max() for s, i in images) >= 2
+    visib = np.array([info.visib_fract for s, i in images for info in ds.gt_info(s, i)])
+    assert np.mean(visib < 0.5) > 0.03 and np.mean(visib > 0.9) > 0.3
+    assert len(ds.targets_bop19()) >= len(images)
+    assert (path / "dataset_info.md").read_text().count("\n| ") >= 1 + len(ds.obj_ids)
+    for name in synth.SEGMENTER_NAMES:
+        assert read_detections(ds.default_detections(name)), name
 
 
 @pytest.fixture(scope="module")

@@ -215,17 +215,16 @@ class TestVsdFromDist:
 @pytest.fixture(scope="module")
 def scene(tiny_ds):
     """(dataset, scene_id, im_id, test depth mm, renderer with the models_eval meshes)."""
-    from bopbench.core.renderer import Renderer
     from bopbench.evaluation.image_errors import depth_test_mm
+    from bopbench.evaluation.vsd_render import two_sided, vsd_renderer
 
     sid = tiny_ds.scene_ids[0]
     iid = tiny_ds.image_ids(sid)[0]
     depth = depth_test_mm(tiny_ds, sid, iid)
-    ren = Renderer(depth.shape[1], depth.shape[0])
+    ren = vsd_renderer(depth.shape[1], depth.shape[0])  # not closed: that would end the shared EGL display
     for o in tiny_ds.obj_ids:
-        ren.add_mesh(o, tiny_ds.model_eval(o))
-    yield tiny_ds, sid, iid, depth, ren
-    ren.close()
+        ren.add_mesh(o, two_sided(tiny_ds.model_eval(o)))
+    return tiny_ds, sid, iid, depth, ren
 
 
 class TestVsdRendered:

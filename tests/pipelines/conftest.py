@@ -41,3 +41,30 @@ def synth_root(tmp_path_factory) -> Path:
     generate(root, seed=0, preset="tiny")
     return root
 
+
+
+@pytest.fixture(scope="session")
+def real_ref(synth_root, tmp_path_factory):
+    """One cold, tracked run of the real stages on 4 images of the tiny synthetic dataset,
+    ensembles ``tight`` and ``tight+bloated``, one thread (so node seconds add up to wall time).
+
+    Tests that change the cache work on a copy of ``cache_dir`` (:func:`copy_cache`).
+    """
+    import time
+    from types import SimpleNamespace
+
+    from pipelines_helpers import FAST, LIMIT, poses
+
+    from bopbench.pipelines.run import run_benchmark
+
+    d = tmp_path_factory.mktemp("real")
+    opts = RunOptions(dataset="synth", bop_root=synth_root, ensembles=[("tight",), ("tight", "bloated")],
+                      cfg=build_config("freezev2", FAST), out_dir=d / "out", cache_dir=d / "cache",
+                      limit_images=LIMIT, metrics=("mssd", "mspd"), tracking_uri=f"sqlite:///{d / 'mlflow.db'}",
+                      experiment="t", threads=1, progress=False)
+    t0 = time.perf_counter()
+    run = run_benchmark(opts)
+    wall = time.perf_counter() - t0
+    return SimpleNamespace(opts=opts, run=run, wall=wall, dir=d, uri=opts.tracking_uri,
+                           poses={r.label: poses(r.csv_path) for r in run.results},
+                           csv_text={r.label: r.csv_path.read_text() for r in run.results})

@@ -108,6 +108,13 @@ class TestScatter:
             y = [p.score for p in panel.points]
             assert {panel.points[i].run_id for i in naive_front(x, y)} == set(panel.front)
 
+    def test_hover_shows_the_differing_config(self, logged):
+        data = scatter_data(load_runs(logged.uri, logged.experiment))
+        for p in (p for panel in data.panels for p in panel.points):
+            n = "100" if logged.tags[p.run_id]["config"] == "fast" else "1000"
+            assert f"config: {logged.tags[p.run_id]['config']}" in p.hover
+            assert f"config.matching.n_hypotheses = {n}<" in p.hover + "<"
+
     def test_page_figure_holds_the_points(self, logged, report_dir):
         page = (report_dir / "index.html").read_text()
         traces = plotly_data(page, "fig-scatter")
@@ -307,3 +314,24 @@ class TestPage:
         row = re.search(r"<tr><td>tless · bloated · full</td>.*?</tr>", runs_html).group(0)
         assert f"<td class='num missing'>{MISSING}</td>" in row
         assert "overlays" in page and "no dataset root" in page
+
+
+class TestDetectionTask:
+    def test_ap_runs_get_their_own_table_and_panel(self):
+        from bopbench.reports.runs import RunRecord
+
+        runs = [RunRecord(f"{i:032x}", "", "synth", ens, "fast", task,
+                          metrics={name: score, "mean_time": 0.5})
+                for i, (ens, task, name, score) in enumerate((
+                    ("tight", "localization", "AR", 0.6), ("tight", "detection", "AP", 0.4),
+                    ("bloated", "detection", "AP", 0.3)))]
+        assert [r.score_name for r in runs] == ["AR", "AP", "AP"]
+        assert RunRecord("0" * 32, "", "synth", "tight", "fast", "detection").score_name == "AP"  # nothing logged
+        tables = {t.task: t for t in dataset_tables(runs)}
+        assert set(tables) == {"localization", "detection"}
+        det = tables["detection"]
+        assert det.score_name == "AP" and det.rows == (("bloated", "fast"), ("tight", "fast"))
+        assert det.bold == {(1, 0), (1, 1), (0, 2), (1, 2)}  # AP max; equal times: both bold
+        panels = {p.task: p for p in scatter_data(runs).panels}
+        assert [p.score for p in panels["detection"].points] == [0.4, 0.3]
+        assert panels["detection"].points[0].score_name == "AP"

@@ -13,6 +13,8 @@ export MPLBACKEND ?= Agg
 DATASET ?= synth
 BOP_ROOT ?= ./data/bop
 SEGMENTATION ?=
+CONFIG ?=
+WORKERS ?=
 OUT ?= out
 EXPERIMENT ?= bopbench
 SYNTH_ROOT ?= ./data/synth-default
@@ -49,7 +51,8 @@ perf: setup
 
 bench: setup
 	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
-		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),)
+		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),) \
+		$(if $(CONFIG),--config $(CONFIG),) $(if $(WORKERS),--workers $(WORKERS),) $(BENCH_ARGS)
 	@$(MAKE) --no-print-directory report
 
 # The bench's store: $MLFLOW_TRACKING_URI when set (bench tracks there), else $(OUT)/mlflow.db.

@@ -89,6 +89,8 @@ def _numeric(path: Path, col: pd.Series, lines: np.ndarray, name: str, integer: 
     if bad.any():
         i = int(np.argmax(bad))
         raw = col.iloc[i]
+        if raw.strip() == name:
+            _fail(path, int(lines[i]), "a second header line (files concatenated?); keep only the first")
         what = "NaN/Inf" if raw.strip().lower().lstrip("+-") in ("nan", "inf", "infinity") else "not a number"
         _fail(path, int(lines[i]), f"column '{name}' value {raw!r} is {what}")
     if integer:

@@ -20,7 +20,6 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from bopbench.core.mesh import Mesh
-from bopbench.core.rle import mask_bbox
 from bopbench.datasets.synth_models import SynthObject, _grid_faces, _value_noise
 from bopbench.datasets.types import GTInfo, GTInstance
 
@@ -354,9 +353,12 @@ def upload_mesh(renderer, key, mesh: Mesh) -> None:
 # Rendering one view
 # ---------------------------------------------------------------------------------------------
 
-def _bbox_or_none(mask: np.ndarray) -> list[int]:
-    """BOP bbox [x, y, w, h] of a mask, [-1, -1, -1, -1] when empty (as the BOP toolkit writes)."""
-    return mask_bbox(mask) if mask.any() else [-1, -1, -1, -1]
+def gt_info_bbox(mask: np.ndarray) -> list[int]:
+    """``[x, y, w, h]`` of a mask as the BOP toolkit's ``calc_gt_info`` writes it into
+    scene_gt_info.json: ``w = x_max - x_min`` and ``h = y_max - y_min`` (its ``calc_2d_bbox``
+    convention, one less than the pixel extent that COCO-style detection boxes use)."""
+    ys, xs = np.nonzero(mask)
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
 def _silhouettes(renderer, objects: list, hulls: list, view: View, K: np.ndarray) -> tuple[list, np.ndarray]:
@@ -436,10 +438,14 @@ def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray
     depth = noisy_depth(res.depth, res.color, rng)
     infos = []
     for m, mv in zip(masks, masks_visib):
+        # as the BOP toolkit's calc_gt_info: px_count_valid over the whole silhouette; both boxes
+        # [-1, -1, -1, -1] when nothing is visible
         px_all = int(m.sum())
         px_visib = int(mv.sum())
-        infos.append(GTInfo(bbox_obj=tuple(_bbox_or_none(m)), bbox_visib=tuple(_bbox_or_none(mv)),
-                            px_count_all=px_all, px_count_valid=int((mv & (depth > 0)).sum()),
+        none = (-1, -1, -1, -1)
+        infos.append(GTInfo(bbox_obj=tuple(gt_info_bbox(m)) if px_visib else none,
+                            bbox_visib=tuple(gt_info_bbox(mv)) if px_visib else none,
+                            px_count_all=px_all, px_count_valid=int((m & (depth > 0)).sum()),
                             px_count_visib=px_visib,
                             visib_fract=float(px_visib / px_all) if px_all else 0.0))
     return RenderedView(rgb, depth, masks, masks_visib, gts, infos)

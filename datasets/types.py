@@ -60,10 +60,15 @@ class GTInstance:
 
 @dataclass(frozen=True)
 class GTInfo:
-    """One ``scene_gt_info.json`` entry (same order as ``scene_gt.json``)."""
+    """One ``scene_gt_info.json`` entry (same order as ``scene_gt.json``).
 
-    bbox_obj: tuple  # (x, y, w, h) px
-    bbox_visib: tuple  # (x, y, w, h) px
+    As the BOP toolkit's ``calc_gt_info`` writes them: boxes ``(x, y, w, h)`` px with
+    ``w = x_max - x_min`` (its ``calc_2d_bbox``), ``(-1, -1, -1, -1)`` when nothing is visible;
+    px_count_valid = silhouette pixels with a non-zero depth measurement.
+    """
+
+    bbox_obj: tuple  # (x, y, w, h) px, whole silhouette
+    bbox_visib: tuple  # (x, y, w, h) px, visible part
     px_count_all: int
     px_count_valid: int
     px_count_visib: int

@@ -43,6 +43,11 @@ def find_toolkit() -> tuple[Toolkit | None, str]:
         return None, f"{ENV_DIR}={root}: no scripts/eval_bop19_pose.py there"
     if not python.is_file():
         return None, f"{ENV_PYTHON}={python}: no such interpreter"
+    params = root / "bop_toolkit_lib" / "dataset_params.py"
+    if not params.is_file() or '"synth"' not in params.read_text(errors="replace"):
+        return None, (f"{params}: does not know the dataset 'synth'; teach it (obj_ids from "
+                      "models_eval/models_info.json, scene ids from test/, im_size from camera.json) "
+                      "and add \"synth\": 15 to the vsd_deltas of scripts/eval_bop19_pose.py")
     return Toolkit(root, python), ""
 
 

@@ -72,7 +72,7 @@ _pinned: dict[str, object] = {}
 
 
 def pin_threads() -> None:
-    """Run the stages single-threaded inside (torch intra-op, BLAS, OpenMP), once per process.
+    """Run the stages single-threaded inside (torch intra-op, BLAS, OpenMP, Open3D's TBB), once per process.
 
     Parallelism comes from the scheduler (threads or worker processes running nodes side by
     side), and results do not depend on the scheduler: with one library thread the floating
@@ -90,6 +90,13 @@ def pin_threads() -> None:
         _pinned["torch"] = torch.get_num_threads()
         torch.set_num_threads(1)
         _pinned["limits"] = threadpool_limits(limits=1)
+        try:  # Open3D's TBB reductions (ICP) otherwise depend on how TBB splits the work
+            import open3d as o3d
+
+            _pinned["open3d"] = o3d.utility.get_max_threads()
+            o3d.utility.set_max_threads(1)
+        except (ImportError, AttributeError):
+            pass
 
 
 def unpin_threads() -> None:
@@ -101,6 +108,10 @@ def unpin_threads() -> None:
 
         torch.set_num_threads(int(_pinned.pop("torch")))
         _pinned.pop("limits").restore_original_limits()
+        if "open3d" in _pinned:
+            import open3d as o3d
+
+            o3d.utility.set_max_threads(int(_pinned.pop("open3d")))
         _pinned.clear()
 
 
@@ -413,7 +424,7 @@ def target_features_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
         except Exception as exc:
             if not ctx.stages.is_candidate_error(exc):
                 raise
-            return None, {"skipped": f"candidate ({cand}): {_reason(exc)}", "cand": cand}
+            return None, {"skipped": f"{_reason(exc)} [candidate {cand}]", "cand": cand}
         return tf.to_arrays(), {"cand": cand}
     return _run(ctx, spec.key, "target_features", unit, deps, body)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import time
 from collections import Counter
 from pathlib import Path
@@ -412,7 +413,8 @@ def failure_summary(run: RunResult) -> str:
     for r in run.results:
         if not r.failed and not r.skipped_candidates:
             continue
-        reasons = Counter(reason.split(" (")[0][:160] for reason in r.failed.values())
+        # group by the reason with its numbers and candidate provenance masked
+        reasons = Counter(re.sub(r"\d+", "#", reason.split(" [candidate")[0])[:200] for reason in r.failed.values())
         lines.append(f"{r.label}: {len(r.failed)} of {r.n_images} images failed"
                      + (f", {r.skipped_candidates} candidates skipped" if r.skipped_candidates else ""))
         for reason, count in reasons.most_common(8):

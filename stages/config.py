@@ -71,6 +71,10 @@ class MatchingConfig:
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)
     batch_size: int = 10000
+    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 = the H best mutually distinct
+    # hypotheses are each refined and the best S_final kept (helps texture-less objects whose wrong
+    # "flipped" poses can out-score the right one on ambiguous correspondences)
+    n_hypotheses: int = 1
 
 
 @dataclass(frozen=True)

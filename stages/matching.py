@@ -61,6 +61,9 @@ class CoarsePose:
         corr_target_idx / corr_query_idx: (C,) int64 the correspondences (target point j, query point i),
             k per target point in descending cosine; corr_cos: (C,) float32 their cosine similarity.
         tau_inlier: mm; diameter: mm; seed: the RANSAC seed; score_kind: "feature" | "inliers".
+        hyp_R (H, 3, 3), hyp_t (H, 3), hyp_s_feat (H,), hyp_inlier_ratio (H,): with
+            ``cfg.n_hypotheses = H > 1``, the H best mutually distinct hypotheses (index 0 = R, t),
+            in float64 and the original frames, for refinement to choose from; empty when H = 1.
     """
 
     R: np.ndarray
@@ -86,6 +89,10 @@ class CoarsePose:
     diameter: float = 0.0
     seed: int = 0
     score_kind: str = "feature"
+    hyp_R: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)), repr=False)
+    hyp_t: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
+    hyp_s_feat: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
+    hyp_inlier_ratio: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """Plain arrays (one 0-d array per scalar field)."""
@@ -369,6 +376,8 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         tau = float(cfg.tau_inlier_rel * diameter)
 
         best_score, best_R, best_t, best_tri = -1.0, None, None, None
+        n_hyp = max(1, int(getattr(cfg, "n_hypotheses", 1)))
+        pool: list[tuple[float, np.ndarray]] = []  # (score, triplet) candidates for n_hypotheses > 1
         n_valid = 0
         t_score = 0.0
         remaining = int(cfg.ransac_iterations)
@@ -392,6 +401,9 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
             j = int(torch.argmax(scores))
             if float(scores[j]) > best_score:
                 best_score, best_tri = float(scores[j]), ci[j].numpy().copy()
+            if n_hyp > 1:
+                top = torch.topk(scores, min(len(scores), 8 * n_hyp)).indices
+                pool.extend(zip(scores[top].tolist(), [c.numpy().copy() for c in ci[top]]))
 
     if best_tri is None:
         return _invalid(f"no valid triplet among {cfg.ransac_iterations} sampled (edge ratio >= {cfg.edge_ratio_min}, "
@@ -401,7 +413,12 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
     # The winning triplet's transform again in float64, in the original (uncentred) frames.
     R64, t64 = kabsch(p_q[corr_np[1][best_tri]], p_t[corr_np[0][best_tri]])
     s_feat, ratio, n_in, n_in_corr = pose_scores(R64, t64, p_t, p_q, *corr_np, n_t, tau)
+    hyp = {}
+    if n_hyp > 1:
+        hyp = _distinct_hypotheses(pool, R64, t64, s_feat, ratio, n_hyp, p_t, p_q, corr_np, n_t, tau, diameter,
+                                   cfg.score)
     return CoarsePose(
+        **hyp,
         R=R64, t=t64, score=s_feat if cfg.score == "feature" else ratio, s_feat=s_feat, inlier_ratio=ratio,
         n_inliers=n_in, n_inlier_corr=n_in_corr, n_target_points=n_t, n_query_points=n_q,
         n_correspondences=len(corr_np[0]), iterations=int(cfg.ransac_iterations), n_valid_hypotheses=n_valid,
@@ -409,3 +426,22 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         corr_target_idx=corr_np[0], corr_query_idx=corr_np[1], corr_cos=corr_np[2],
         tau_inlier=tau, diameter=float(diameter), seed=int(seed), score_kind=cfg.score,
     )
+
+
+def _distinct_hypotheses(pool, R0, t0, s0, r0, n_hyp, p_t, p_q, corr, n_t, tau, diameter, kind) -> dict:
+    """The ``n_hyp`` best hypotheses (the winner first) that differ pairwise by > 0.1 x diameter
+    in translation or > 15 deg in rotation, re-estimated in float64."""
+    from bopbench.core.transforms import rotation_angle_deg
+
+    Rs, ts, sf, ir = [R0], [t0], [s0], [r0]
+    for _, tri in sorted(pool, key=lambda st: -st[0]):
+        if len(Rs) >= n_hyp:
+            break
+        R, t = kabsch(p_q[corr[1][tri]], p_t[corr[0][tri]])
+        if any(np.linalg.norm(t - tk) <= 0.1 * diameter and rotation_angle_deg(R, Rk) <= 15.0
+               for Rk, tk in zip(Rs, ts)):
+            continue
+        f, r, *_ = pose_scores(R, t, p_t, p_q, *corr, n_t, tau)
+        Rs.append(R), ts.append(t), sf.append(f), ir.append(r)
+    return dict(hyp_R=np.stack(Rs), hyp_t=np.stack(ts), hyp_s_feat=np.asarray(sf, np.float64),
+                hyp_inlier_ratio=np.asarray(ir, np.float64))

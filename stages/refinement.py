@@ -181,7 +181,24 @@ def refined_pose(
                            s_coarse=0.0, s_fine=0.0, s_icp=0.0, s_final=0.0, s_icp_visible=0.0, icp_fitness=0.0,
                            icp_rmse=0.0, n_icp_source=0, valid=False, seconds=time.perf_counter() - t0, **common)
 
-    R0, t0_ = np.asarray(coarse.R, dtype=np.float64), np.asarray(coarse.t, dtype=np.float64)
+    hyps = [(np.asarray(coarse.R, dtype=np.float64), np.asarray(coarse.t, dtype=np.float64),
+             float(coarse.s_feat), float(coarse.inlier_ratio))]
+    if len(getattr(coarse, "hyp_R", ())) > 1:  # matching.n_hypotheses > 1: refine each, keep the best S_final
+        hyps = [(np.asarray(R_, np.float64), np.asarray(t_, np.float64), float(f_), float(r_))
+                for R_, t_, f_, r_ in zip(coarse.hyp_R, coarse.hyp_t, coarse.hyp_s_feat, coarse.hyp_inlier_ratio)]
+    tgt_pcd = _pcd(dense)
+    if method == "point_to_plane" and len(dense) >= MIN_ICP_POINTS:
+        tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
+    best = None
+    for R0, t0_, s_feat_c, ratio_c in hyps:
+        cand = _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, diameter, method, cfg)
+        if best is None or cand["s_final"] > best["s_final"]:
+            best = cand
+    return RefinedPose(**best, valid=True, seconds=time.perf_counter() - t0, **common)
+
+
+def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, diameter, method, cfg) -> dict:
+    """ICP from one coarse hypothesis and its scores (the RefinedPose fields that depend on it)."""
     if normals is not None and getattr(cfg, "icp_visible_only", True):
         normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         src_mask = facing_camera(R0, t0_, p_q, normals)
@@ -191,12 +208,10 @@ def refined_pose(
 
     R, t = R0, t0_
     fitness, rmse = 0.0, 0.0
-    tgt_pcd = _pcd(dense)
     if len(src) >= MIN_ICP_POINTS and len(dense) >= MIN_ICP_POINTS:
         T0 = np.eye(4)
         T0[:3, :3], T0[:3, 3] = R0, t0_
         if method == "point_to_plane":
-            tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
             est = o3d.pipelines.registration.TransformationEstimationPointToPlane()
         else:
             est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
@@ -225,11 +240,8 @@ def refined_pose(
     s_feat_fine, ratio_fine, *_ = pose_scores(R, t, p_t, p_q, coarse.corr_target_idx, coarse.corr_query_idx,
                                              coarse.corr_cos, n_t, float(coarse.tau_inlier))
     if cfg.score == "feature":
-        s_c, s_f = float(coarse.s_feat), s_feat_fine
+        s_c, s_f = s_feat_c, s_feat_fine
     else:
-        s_c, s_f = float(coarse.inlier_ratio), ratio_fine
-    return RefinedPose(
-        R=R, t=t, s_coarse=s_c, s_fine=s_f, s_icp=s_icp, s_final=final_score(s_c, s_f, s_icp, cfg),
-        s_icp_visible=s_icp_vis, icp_fitness=fitness, icp_rmse=rmse, n_icp_source=int(len(src)), valid=True,
-        seconds=time.perf_counter() - t0, **common,
-    )
+        s_c, s_f = ratio_c, ratio_fine
+    return dict(R=R, t=t, s_coarse=s_c, s_fine=s_f, s_icp=s_icp, s_final=final_score(s_c, s_f, s_icp, cfg),
+                s_icp_visible=s_icp_vis, icp_fitness=fitness, icp_rmse=rmse, n_icp_source=int(len(src)))

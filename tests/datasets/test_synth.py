@@ -207,11 +207,16 @@ class TestGroundTruth:
                 assert info.px_count_all == m.sum()
                 assert info.px_count_visib == mv.sum()
                 assert not np.any(mv & ~m)
-                assert info.px_count_valid == (mv & (depth > 0)).sum()
+                # BOP toolkit conventions (calc_gt_info): valid depth counted over the whole
+                # silhouette; boxes are [x, y, x_max - x_min, y_max - y_min], -1s if nothing visible
+                assert info.px_count_valid == (m & (depth > 0)).sum()
                 assert info.visib_fract == pytest.approx(mv.sum() / max(m.sum(), 1))
                 if mv.any():
-                    assert list(info.bbox_visib) == mask_bbox(mv)
-                assert list(info.bbox_obj) == mask_bbox(m)
+                    for box, mask in ((info.bbox_visib, mv), (info.bbox_obj, m)):
+                        x, y, w, h = mask_bbox(mask)
+                        assert list(box) == [x, y, w - 1, h - 1]
+                else:
+                    assert list(info.bbox_visib) == list(info.bbox_obj) == [-1, -1, -1, -1]
 
     def test_rerendering_gt_reproduces_masks(self, ds):
         from bopbench.core.renderer import get_renderer
@@ -490,6 +495,11 @@ def test_official_toolkit_reads_the_synthetic_dataset(ds, synth_root, toolkit):
         np.testing.assert_array_equal(inout.load_im(sp / "rgb" / "000000.png"), ds.rgb(s, 0))
         mv = inout.load_im(sp / "mask_visib" / "000000_000000.png")
         np.testing.assert_array_equal(mv > 0, ds.mask_visib(s, 0, 0))
+        for gt_id, a in enumerate(info[0]):  # boxes in the toolkit's own convention (calc_2d_bbox)
+            if a["px_count_visib"]:
+                for key, folder in (("bbox_obj", "mask"), ("bbox_visib", "mask_visib")):
+                    ys, xs = (inout.load_im(sp / folder / f"000000_{gt_id:06d}.png") > 0).nonzero()
+                    assert a[key] == [int(v) for v in misc.calc_2d_bbox(xs, ys)]
     assert derived == want
     for folder in ("models", "models_eval"):
         infos = inout.load_json(path / folder / "models_info.json", keys_to_int=True)

@@ -6,7 +6,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from pipelines_helpers import FAST
+from pipelines_helpers import FAST, copy_cache
 
 from bopbench.pipelines.cli import main
 
@@ -44,10 +44,11 @@ def test_bench_missing_dataset_says_where(tmp_path, capsys):
 
 
 @pytest.mark.timeout(300)
-def test_run_exit_codes_and_cache_commands(synth_root, tmp_path, capsys):
-    base = ["run", "--dataset", "synth", "--bop-root", str(synth_root), "--segmentation", "tight",
+def test_run_exit_codes_and_cache_commands(real_ref, tmp_path, capsys):
+    cache = copy_cache(real_ref.opts.cache_dir, tmp_path / "cache", ("query_caching",))
+    base = ["run", "--dataset", "synth", "--bop-root", str(real_ref.opts.bop_root), "--segmentation", "tight",
             "--limit-images", "1", "--metrics", "mssd,mspd", "--no-track", "--no-progress",
-            "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache"), "--set", *FAST]
+            "--out", str(tmp_path / "out"), "--cache", str(cache), "--set", *FAST]
     assert main(base) == 0
     out = capsys.readouterr().out
     assert "tight" in out and "AR" in out and "freezev2_synth-test.csv" in out
@@ -65,3 +66,31 @@ def test_run_exit_codes_and_cache_commands(synth_root, tmp_path, capsys):
     assert main(["cache", "clear", "--cache", str(tmp_path / "cache")]) == 0
     assert "removed" in capsys.readouterr().out
     assert not any((tmp_path / "cache").glob("*/*.json"))
+
+
+@pytest.mark.timeout(400)
+def test_bench_generates_synth_compares_ensembles_and_reports(real_ref, tmp_path, capsys):
+    """`make bench` on the synthetic dataset: generated if absent, each simulated segmenter alone and
+    their union, the table of AR and FPS, then the report's path (tiny preset, 1 image here)."""
+    synth_root = tmp_path / "synth-default"
+    cache = copy_cache(real_ref.opts.cache_dir, tmp_path / "cache")  # same dataset bytes: same keys
+    rc = main(["bench", "--synth-root", str(synth_root), "--synth-preset", "tiny", "--limit-images", "1",
+               "--metrics", "mssd,mspd", "--config", "freezev2", "--set", *FAST, "--no-progress",
+               "--out", str(tmp_path / "out"), "--cache", str(cache)])
+    out = capsys.readouterr().out
+    assert rc == 0, out
+    assert (synth_root / "synth" / "test_targets_bop19.json").is_file() and "generating the synthetic" in out
+    lines = out.splitlines()
+    head = next(i for i, ln in enumerate(lines) if ln.startswith("ensemble") and "AR" in ln and "FPS" in ln)
+    rows = [ln.split()[0] for ln in lines[head + 2:head + 6]]
+    assert rows == ["tight", "bloated", "noisy", "tight+bloated+noisy"]
+    report = [ln for ln in lines if ln.startswith("report: ")]
+    assert len(report) == 1 and lines.index(report[0]) > head
+    path = Path(report[0].split()[1])
+    assert path.name == "index.html" and path.is_file() and path.parent == (tmp_path / "out" / "report").resolve()
+    from mlflow.tracking import MlflowClient
+
+    c = MlflowClient(f"sqlite:///{(tmp_path / 'out' / 'mlflow.db').resolve()}")
+    runs = c.search_runs([c.get_experiment_by_name("bopbench").experiment_id])
+    assert sorted(r.data.tags["ensemble"] for r in runs if r.data.tags.get("bopbench.role") == "child") == \
+        sorted(rows)

@@ -53,7 +53,6 @@ bench: setup
 	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
 		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),) \
 		$(if $(CONFIG),--config $(CONFIG),) $(if $(WORKERS),--workers $(WORKERS),) $(BENCH_ARGS)
-	@$(MAKE) --no-print-directory report
 
 # The bench's store: $MLFLOW_TRACKING_URI when set (bench tracks there), else $(OUT)/mlflow.db.
 report: setup

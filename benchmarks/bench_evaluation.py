@@ -54,7 +54,7 @@ def _child_ours(root: str, csv: str, workers: int, metrics: str) -> None:
 def _child_toolkit(root: str, csv: str, workers: int) -> None:
     from bopbench.evaluation.toolkit_ref import find_toolkit, run_toolkit
 
-    tk, why = find_toolkit()
+    tk, _ = find_toolkit()
     res = run_toolkit(tk, Path(root), Path(csv), workers=workers)
     res["peak_mb"] = _peak_rss_mb()
     print(json.dumps(res))
@@ -82,17 +82,15 @@ def ensure_dataset(root: Path, preset: str, seed: int = 0) -> Path:
 def replicated_dataset(src_root: Path, dst_root: Path, n_images: int) -> int:
     """A dataset of about ``n_images`` images: the scenes of ``src_root/synth`` linked again under
     new scene ids (models, camera and targets rewritten). Returns the number of images."""
-    import json as _json
-
     src = src_root / "synth"
     dst = dst_root / "synth"
     (dst / "test").mkdir(parents=True)
     for name in ("models", "models_eval", "camera.json"):
         (dst / name).symlink_to(src / name)
     scenes = sorted(p for p in (src / "test").iterdir() if p.is_dir())
-    per_scene = {p.name: len(_json.loads((p / "scene_gt.json").read_text())) for p in scenes}
-    t19 = _json.loads((src / "test_targets_bop19.json").read_text())
-    t24 = _json.loads((src / "test_targets_bop24.json").read_text())
+    per_scene = {p.name: len(json.loads((p / "scene_gt.json").read_text())) for p in scenes}
+    t19 = json.loads((src / "test_targets_bop19.json").read_text())
+    t24 = json.loads((src / "test_targets_bop24.json").read_text())
     out19, out24, n, sid = [], [], 0, 0
     while n < n_images:
         for p in scenes:
@@ -104,8 +102,8 @@ def replicated_dataset(src_root: Path, dst_root: Path, n_images: int) -> int:
             n += per_scene[p.name]
             if n >= n_images:
                 break
-    (dst / "test_targets_bop19.json").write_text(_json.dumps(out19))
-    (dst / "test_targets_bop24.json").write_text(_json.dumps(out24))
+    (dst / "test_targets_bop19.json").write_text(json.dumps(out19))
+    (dst / "test_targets_bop24.json").write_text(json.dumps(out24))
     return n
 
 
@@ -115,7 +113,7 @@ def write_csv(root: Path, out_dir: Path, seed: int) -> Path:
     from bopbench.evaluation.perturb import perturbed_estimates
 
     ds = BopDataset.open(root, "synth")
-    return write_results_csv(out_dir / f"bench_synth-test.csv", perturbed_estimates(ds, seed=seed))
+    return write_results_csv(out_dir / "bench_synth-test.csv", perturbed_estimates(ds, seed=seed))
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -142,7 +140,7 @@ def main(argv: list[str] | None = None) -> None:
               f"{ours['n_renders']} renders", flush=True)
         tk, why = find_toolkit()
         if tk is None or a.no_toolkit:
-            print(f"toolkit  : not run ({why or '--no-toolkit'})")
+            print(f"toolkit  : not run ({'--no-toolkit' if a.no_toolkit else why})")
         else:
             ref = _run_child(["--child-toolkit", str(root), str(csv), str(a.workers)])
             print(f"toolkit  : {ref['seconds']:8.2f} s  peak {ref['peak_mb']:7.0f} MB  AR "

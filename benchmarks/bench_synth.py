@@ -26,7 +26,6 @@ BUDGET_S = 120.0
 def main() -> None:
     import numpy as np
 
-    from bopbench.core.renderer import get_renderer
     from bopbench.datasets import synth
     from bopbench.datasets import synth_models as sm
     from bopbench.datasets import synth_scenes as ss
@@ -45,7 +44,7 @@ def main() -> None:
         print(f"{'generate (default)':<22} {wall:>8.1f} {cpu:>8.1f} {wall / n_img:>8.2f} {wall / BUDGET_S:>9.2f}")
 
         # silhouettes: grouped passes vs one pass per instance, on the first scenes' views
-        renderer = get_renderer(ss.WIDTH, ss.HEIGHT)
+        renderer = synth.generator_renderer()
         meshes = {oid: sm.build_mesh(sm.CATALOGUE_BY_ID[oid]) for oid in p.obj_ids}
         for oid, mesh in meshes.items():
             ss.upload_mesh(renderer, ("bench_synth", oid), mesh)

@@ -15,6 +15,7 @@ output is a pure function of (seed, preset, GENERATOR_VERSION): the same bytes e
 from __future__ import annotations
 
 import shutil
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,7 +33,7 @@ from bopbench.datasets.writer import (write_camera_json, write_depth_png, write_
                                       write_rgb, write_scene_camera, write_scene_gt, write_scene_gt_info,
                                       write_targets)
 
-GENERATOR_VERSION = "2"
+GENERATOR_VERSION = "3"
 DATASET_NAME = "synth"
 SPLIT = "test"
 # mm per raw depth unit in the depth PNGs (0.1 mm: up to 6.5 m fits 16 bits)
@@ -142,9 +143,7 @@ def generate(out_dir: Path, seed: int = 0, preset: str = "tiny") -> Path:
     K = ss.intrinsics()
     write_camera_json(out / "camera.json", K, ss.WIDTH, ss.HEIGHT, DEPTH_SCALE)
 
-    from bopbench.core.renderer import get_renderer
-
-    renderer = get_renderer(ss.WIDTH, ss.HEIGHT)
+    renderer = generator_renderer()
     for oid, mesh in meshes.items():
         ss.upload_mesh(renderer, _object_key(oid), mesh)
 
@@ -194,6 +193,26 @@ def generate(out_dir: Path, seed: int = 0, preset: str = "tiny") -> Path:
         write_detections(detections_path(out, name), dets)
     _write_info(out, seed, p, infos, n_inst, len(targets24), {k: len(v) for k, v in detections.items()})
     return out
+
+
+_local = threading.local()
+_DEAD_RENDERERS: list = []  # never collected: a finaliser would end the EGL display of the live ones
+
+
+def generator_renderer():
+    """The ``Renderer`` (WIDTH x HEIGHT) the generator draws with, one per thread, kept for the
+    life of the process like ``core.renderer.get_renderer``'s (closing one EGL renderer kills the
+    others). Single-sample (``msaa=False``): every pixel of a mask and of the depth map is
+    decided at its centre, as the BOP toolkit's own renderer does, and CPU rasterisers draw it
+    2-3x faster than 4x multisampling. Re-render GT with it to reproduce the masks bit for bit."""
+    r = getattr(_local, "renderer", None)
+    if r is None or not r.is_alive():  # another renderer's close() ended the shared EGL display
+        from bopbench.core.renderer import Renderer
+
+        if r is not None:
+            _DEAD_RENDERERS.append(r)
+        r = _local.renderer = Renderer(ss.WIDTH, ss.HEIGHT, msaa=False)
+    return r
 
 
 def detections_path(dataset_path: Path, segmenter: str) -> Path:

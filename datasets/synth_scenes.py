@@ -206,7 +206,7 @@ def sample_views(rng: np.random.Generator, n: int, placements: list[Placement]) 
     az0 = rng.uniform(0, 2 * np.pi)
     views = []
     for k in range(n):
-        for attempt in range(VIEW_REDRAWS):
+        for _ in range(VIEW_REDRAWS):
             az = az0 + 2 * np.pi * k / n + rng.uniform(-0.4, 0.4)
             el = np.radians(rng.uniform(*ELEVATION_DEG))
             d = rng.uniform(*DISTANCE_MM)
@@ -317,36 +317,9 @@ def noisy_rgb(color: np.ndarray, view: View, rng: np.random.Generator) -> np.nda
 
 
 def upload_mesh(renderer, key, mesh: Mesh) -> None:
-    """Upload ``mesh`` to ``renderer`` under ``key`` so that its vertex colours are rendered.
-
-    ``Renderer.add_mesh`` passes a material to pyrender, which then drops the per-vertex
-    colours (every model renders uniform grey). Until core handles that, the synthetic
-    generator builds the pyrender primitive itself, with the colours linearised (pyrender
-    multiplies them into the linear-light colour before its 1/2.2 gamma) and the same opaque,
-    rough material, and registers it in the renderer's mesh cache. No-op if ``key`` is present.
-    """
-    if renderer.has_mesh(key):
-        return
-    import pyrender
-
-    cache = getattr(renderer, "_meshes", None)
-    if mesh.vertex_colors is None or not isinstance(cache, dict):
-        renderer.add_mesh(key, mesh)
-        return
-    rgba = np.ones((mesh.n_vertices, 4), np.float32)
-    rgba[:, :3] = (np.asarray(mesh.vertex_colors, np.float32) / 255.0) ** 2.2
-    normals = mesh.normals
-    if normals is None:
-        from bopbench.core.mesh import vertex_normals
-
-        normals = vertex_normals(mesh)
-    material = pyrender.MetallicRoughnessMaterial(metallicFactor=0.0, roughnessFactor=0.9,
-                                                  baseColorFactor=np.ones(4), alphaMode="OPAQUE")
-    prim = pyrender.Primitive(positions=np.asarray(mesh.vertices, np.float32),
-                              normals=np.asarray(normals, np.float32), color_0=rgba,
-                              indices=np.asarray(mesh.faces, np.int32).reshape(-1, 3),
-                              material=material, mode=pyrender.constants.GLTF.TRIANGLES)
-    cache[key] = pyrender.Mesh(primitives=[prim])
+    """Upload ``mesh`` to ``renderer`` under ``key`` (no-op if present); its per-vertex colours
+    are rendered (``Renderer.add_mesh`` passes them as the primitive's linearised COLOR_0)."""
+    renderer.add_mesh(key, mesh)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -54,7 +54,9 @@ class CoarsePose:
         s_feat: ``S_feat^coarse`` (Eq. 5) of the best hypothesis; inlier_ratio: its inlier ratio over P_T^sparse.
         n_inliers: target points with at least one inlier correspondence; n_inlier_corr: inlier correspondences.
         n_target_points / n_query_points / n_correspondences: |P_T^sparse|, |P_Q|, |C|.
-        iterations: triplets sampled; n_valid_hypotheses: triplets that passed pruning and were scored.
+        iterations: triplets sampled (``ransac_iterations``, more when topped up to ``ransac_min_valid``
+            valid ones, at most ``ransac_max_iterations``); n_valid_hypotheses: triplets that passed
+            pruning and were scored.
         seconds: wall time of the whole stage; seconds_scoring: of the hypothesis scoring only.
         valid: False for degenerate input (too few points, no valid triplet); then score = 0.
         reason: why not valid ("" when valid).
@@ -381,10 +383,17 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         n_valid = 0
         t_score = 0.0
         remaining = int(cfg.ransac_iterations)
+        min_valid = int(getattr(cfg, "ransac_min_valid", 0))
+        extra = max(0, int(getattr(cfg, "ransac_max_iterations", 0)) - remaining)
         bs = max(1, int(cfg.batch_size))
-        while remaining > 0:
+        n_drawn = 0
+        while remaining > 0 or (n_valid < min_valid and extra > 0):
+            if remaining <= 0:  # top-up batch
+                remaining = min(bs, extra)
+                extra -= remaining
             b = min(bs, remaining)
             remaining -= b
+            n_drawn += b
             tj = _distinct_triplets(n_t, b, gen)  # (b, 3) target point ids
             rk = torch.randint(0, k, (b, 3), generator=gen)
             ci = tj * k + rk  # correspondence ids
@@ -406,9 +415,9 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
                 pool.extend(zip(scores[top].tolist(), [c.numpy().copy() for c in ci[top]]))
 
     if best_tri is None:
-        return _invalid(f"no valid triplet among {cfg.ransac_iterations} sampled (edge ratio >= {cfg.edge_ratio_min}, "
+        return _invalid(f"no valid triplet among {n_drawn} sampled (edge ratio >= {cfg.edge_ratio_min}, "
                         f"edges <= diameter {diameter:.1f} mm)", n_t, n_q, cfg, diameter, seed, t0, p_t,
-                        corr_np, int(cfg.ransac_iterations))
+                        corr_np, int(n_drawn))
 
     # The winning triplet's transform again in float64, in the original (uncentred) frames.
     R64, t64 = kabsch(p_q[corr_np[1][best_tri]], p_t[corr_np[0][best_tri]])
@@ -421,7 +430,7 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         **hyp,
         R=R64, t=t64, score=s_feat if cfg.score == "feature" else ratio, s_feat=s_feat, inlier_ratio=ratio,
         n_inliers=n_in, n_inlier_corr=n_in_corr, n_target_points=n_t, n_query_points=n_q,
-        n_correspondences=len(corr_np[0]), iterations=int(cfg.ransac_iterations), n_valid_hypotheses=n_valid,
+        n_correspondences=len(corr_np[0]), iterations=int(n_drawn), n_valid_hypotheses=n_valid,
         seconds=time.perf_counter() - t0, seconds_scoring=t_score, valid=True, reason="",
         corr_target_idx=corr_np[0], corr_query_idx=corr_np[1], corr_cos=corr_np[2],
         tau_inlier=tau, diameter=float(diameter), seed=int(seed), score_kind=cfg.score,

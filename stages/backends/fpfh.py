@@ -20,7 +20,7 @@ from .pointcloud import _o3d_cloud, estimate_normals
 
 
 class FPFHBackend(GeometricBackend):
-    """33-D FPFH (three 11-bin histograms of Darboux-frame angles, each summing to 100)."""
+    """33-D FPFH (three 11-bin histograms of Darboux-frame angles; Open3D scales each to sum to 200)."""
 
     name = "fpfh"
     dim = 33

@@ -219,9 +219,7 @@ class TestGroundTruth:
                     assert list(info.bbox_visib) == list(info.bbox_obj) == [-1, -1, -1, -1]
 
     def test_rerendering_gt_reproduces_masks(self, ds):
-        from bopbench.core.renderer import get_renderer
-
-        r = get_renderer(640, 480)
+        r = synth.generator_renderer()
         for oid in ds.obj_ids:
             r.add_mesh(("test_synth", oid), ds.model(oid))
         for s, i in _images(ds):
@@ -229,12 +227,10 @@ class TestGroundTruth:
             res = r.render([(("test_synth", g.obj_id), g.R, g.t) for g in gts], ds.camera(s, i).K,
                            color=False, depth=False, masks=True)
             for inst, info in enumerate(ds.gt_info(s, i)):
+                # the written poses (JSON floats round-trip exactly) and models give the same pixels
                 assert res.masks[inst].sum() == info.px_count_all
-                mv = ds.mask_visib(s, i, inst)
-                mine = res.visib_label == inst
-                union = np.logical_or(mine, mv).sum()
-                if union:
-                    assert np.logical_and(mine, mv).sum() / union > 0.99
+                np.testing.assert_array_equal(res.masks[inst], ds.mask(s, i, inst))
+                np.testing.assert_array_equal(res.visib_label == inst, ds.mask_visib(s, i, inst))
 
     def test_occlusion_present(self, ds):
         fr = [info.visib_fract for s, i in _images(ds) for info in ds.gt_info(s, i)]
@@ -257,9 +253,7 @@ class TestGroundTruth:
 
     def test_depth_noise_and_holes(self, ds):
         """Depth residuals against a clean rendering follow sigma = 1.5e-6 z^2; holes exist."""
-        from bopbench.core.renderer import get_renderer
-
-        r = get_renderer(640, 480)
+        r = synth.generator_renderer()
         for oid in ds.obj_ids:
             r.add_mesh(("test_synth", oid), ds.model(oid))
         z_all, res_all, hole_frac = [], [], []

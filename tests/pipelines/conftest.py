@@ -1,7 +1,6 @@
 """Shared fixtures of the pipeline tests: a hand-made mini BOP dataset and stand-in stages."""
 from __future__ import annotations
 
-import shutil
 import sys
 from pathlib import Path
 

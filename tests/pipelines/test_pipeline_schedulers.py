@@ -1,10 +1,11 @@
-"""Threaded vs 2-worker LocalCluster vs a real `dask scheduler` + `dask worker` on loopback,
-and a run killed half-way that resumes from the cache."""
+"""A run killed half-way resumes from the cache, with the stand-in stages (fast, exact counts).
+
+The same with the real stages, through the `bopbench` process, and the threaded scheduler vs a
+2-worker LocalCluster vs a real `dask scheduler` + `dask worker`, are in test_pipeline_real.py."""
 from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,58 +17,11 @@ from bopbench.datasets.results import read_results_csv
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.run import run_benchmark
 
-TESTS = str(Path(__file__).resolve().parent)
-BIN = Path(sys.executable).parent
 
 
 def _poses(path):
     """The CSV without its time column (seconds differ from run to run)."""
     return sorted((e.scene_id, e.im_id, e.obj_id, e.score, tuple(e.R.ravel()), tuple(e.t)) for e in read_results_csv(path))
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-@pytest.mark.timeout(240)
-def test_threaded_localcluster_remote_identical(toy_opts, tmp_path, monkeypatch):
-    # the stand-in stages live in the tests folder: let worker processes import them
-    monkeypatch.setenv("PYTHONPATH", TESTS + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    ref = run_benchmark(toy_opts(cache_dir=tmp_path / "c0", out_dir=tmp_path / "o0"))
-    lc = run_benchmark(toy_opts(cache_dir=tmp_path / "c1", out_dir=tmp_path / "o1", workers=2))
-    assert _poses(lc.results[0].csv_path) == _poses(ref.results[0].csv_path)
-    assert len(_poses(ref.results[0].csv_path)) == 10
-    assert sum(1 for m in lc.metas.values() if m["ran"] and m["ok"]) == \
-        sum(1 for m in ref.metas.values() if m["ran"] and m["ok"])
-
-    port = _free_port()
-    env = dict(os.environ, DASK_DISTRIBUTED__WORKER__DAEMON="False")
-    sched = subprocess.Popen([str(BIN / "dask"), "scheduler", "--host", "127.0.0.1", "--port", str(port),
-                              "--dashboard-address", "127.0.0.1:0"], env=env,
-                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    worker = subprocess.Popen([str(BIN / "dask"), "worker", f"tcp://127.0.0.1:{port}", "--nthreads", "1",
-                               "--nworkers", "1", "--host", "127.0.0.1", "--dashboard-address", "127.0.0.1:0",
-                               "--no-nanny"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    try:
-        from distributed import Client
-
-        with Client(f"tcp://127.0.0.1:{port}", timeout=60) as c:
-            c.wait_for_workers(1, timeout=60)
-        rem = run_benchmark(toy_opts(cache_dir=tmp_path / "c2", out_dir=tmp_path / "o2",
-                                     scheduler=f"tcp://127.0.0.1:{port}"))
-        assert _poses(rem.results[0].csv_path) == _poses(ref.results[0].csv_path)
-        assert rem.results[0].failed.keys() == ref.results[0].failed.keys() == {(1, 0)}
-    finally:
-        for p in (worker, sched):
-            p.send_signal(signal.SIGTERM)
-        for p in (worker, sched):
-            try:
-                p.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait()
 
 
 RUNNER = """

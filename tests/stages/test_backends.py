@@ -1,0 +1,130 @@
+"""Feature backends: the registry, XFeat (shipped weights), DINOv2 and GeDi with small
+random-initialised models (no weights here), FPFH; missing weights are errors, never a fallback."""
+import numpy as np
+import pytest
+import torch
+
+from bopbench.core.errors import BackendError
+from bopbench.core.transforms import random_rotation
+from bopbench.stages.backends import GEOMETRIC_BACKENDS, VISUAL_BACKENDS, get_geometric, get_visual
+from bopbench.stages.backends.dinov2 import DinoV2Backend, DinoViT, ViTSpec
+from bopbench.stages.backends.gedi import GeDiBackend, GeDiNet
+from bopbench.stages.config import BackendConfig
+
+
+def _images(b=2, h=96, w=128, seed=0):
+    return np.random.default_rng(seed).integers(0, 256, size=(b, h, w, 3), dtype=np.uint8)
+
+
+def _cloud(n=600, seed=0):
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3)) * np.array([40.0, 25.0, 15.0])
+    return p
+
+
+def test_unknown_backend_lists_the_known_ones():
+    with pytest.raises(BackendError, match="unknown visual backend 'sift'.*dinov2, xfeat"):
+        get_visual("sift")
+    with pytest.raises(BackendError, match="unknown geometric backend 'shot'.*fpfh, gedi"):
+        get_geometric("shot")
+    assert set(VISUAL_BACKENDS) == {"xfeat", "dinov2"} and set(GEOMETRIC_BACKENDS) == {"fpfh", "gedi"}
+
+
+def test_xfeat_shapes_unit_norm_determinism_and_silence(capfd):
+    vis = get_visual("xfeat")
+    assert capfd.readouterr().out == ""  # XFeat() prints its weights path; silenced
+    x = _images()
+    a = vis.dense_features(x)
+    assert a.shape == (2, 64, 96 // 8, 128 // 8) and a.dtype == torch.float32
+    np.testing.assert_allclose(a.norm(dim=1).numpy(), 1.0, atol=1e-5)
+    assert torch.equal(a, vis.dense_features(x))
+    f = vis.features_at(a, (96, 128), [np.array([[10.0, 20.0], [100.0, 50.0]]), np.zeros((0, 2))])
+    assert f[0].shape == (2, 64) and f[1].shape == (0, 64)
+    assert capfd.readouterr().out == ""
+    with pytest.raises(BackendError, match="uint8"):
+        vis.dense_features(x.astype(np.float32))
+
+
+def _tiny_vit(seed=0):
+    torch.manual_seed(seed)
+    return DinoViT(ViTSpec(embed_dim=32, depth=3, num_heads=2, img_size=224))
+
+
+def test_dinov2_random_model_shapes_layer_and_determinism():
+    model = _tiny_vit()
+    x = _images(2, 100, 100)
+    b2 = DinoV2Backend(model, layer=2)
+    a = b2.dense_features(x)
+    assert a.shape == (2, 32, 16, 16) and b2.dim == 32  # 224 px = 16 x 14: one token per patch
+    assert torch.equal(a, b2.dense_features(x))
+    # layer 2 (1-based) = the second block's tokens after the final norm, as get_intermediate_layers
+    t = torch.from_numpy(x).permute(0, 3, 1, 2).float() / 255.0
+    t = torch.nn.functional.interpolate(t, size=(224, 224), mode="bilinear", align_corners=False, antialias=True)
+    t = (t - b2._mean) / b2._std
+    (ref,) = model.get_intermediate_layers(t, n=[1], reshape=True, norm=True)
+    torch.testing.assert_close(a, ref)
+    a3 = DinoV2Backend(model, layer=3).dense_features(x)
+    assert not torch.allclose(a, a3)
+    with pytest.raises(BackendError, match="dinov2_layer.*1..3"):
+        DinoV2Backend(model, layer=4)
+
+
+def test_dinov2_missing_or_wrong_checkpoint(tmp_path):
+    missing = tmp_path / "nope" / "dinov2_vitl14_pretrain.pth"
+    with pytest.raises(BackendError) as e:
+        get_visual("dinov2", BackendConfig(visual="dinov2", dinov2_checkpoint=str(missing)))
+    assert str(missing) in str(e.value) and "facebookresearch/dinov2" in str(e.value)
+    with pytest.raises(BackendError, match="no checkpoint configured.*dl.fbaipublicfiles.com"):
+        get_visual("dinov2", BackendConfig(visual="dinov2"))
+    with pytest.raises(BackendError, match=f"{tmp_path}.*no DINOv2 vitl14 weights"):
+        get_visual("dinov2", BackendConfig(visual="dinov2", dinov2_checkpoint=str(tmp_path)))
+    wrong = tmp_path / "wrong.pth"
+    torch.save(_tiny_vit().state_dict(), wrong)
+    with pytest.raises(BackendError, match="not a DINOv2 vits14 checkpoint"):
+        get_visual("dinov2", BackendConfig(visual="dinov2", dinov2_checkpoint=str(wrong), dinov2_arch="vits14"))
+
+
+def test_gedi_random_model_shapes_determinism_rotation_invariance(tmp_path):
+    torch.manual_seed(0)
+    gedi = GeDiBackend(GeDiNet(dim=32), samples_lrf=500, samples_out=128, batch=8)
+    p = _cloud()
+    q = p[:6]
+    a = gedi.describe(p, None, q, 30.0)
+    assert a.shape == (6, 32) and a.dtype == np.float32
+    np.testing.assert_allclose(np.linalg.norm(a, axis=1), 1.0, atol=1e-5)
+    np.testing.assert_array_equal(a, gedi.describe(p, None, q, 30.0))
+    R = random_rotation(np.random.default_rng(1))
+    b = gedi.describe(p @ R.T + 5.0, None, q @ R.T + 5.0, 30.0)  # LRF: invariant to rigid motions
+    assert np.min(np.sum(a * b, axis=1)) > 0.99
+    assert not np.allclose(a, gedi.describe(p, None, q, 45.0))  # the radius matters
+    # a checkpoint in GeDi's format loads strictly
+    ck = tmp_path / "chkpt.tar"
+    torch.save({"pnet_model_state_dict": gedi.net.state_dict()}, ck)
+    loaded = get_geometric("gedi", BackendConfig(geometric="gedi", gedi_checkpoint=str(ck)))
+    loaded.samples_lrf, loaded.samples_out, loaded.batch = 500, 128, 8
+    np.testing.assert_allclose(loaded.describe(p, None, q, 30.0), a, atol=1e-6)
+
+
+def test_gedi_missing_checkpoint_names_path_and_source(tmp_path):
+    missing = tmp_path / "gedi" / "chkpt.tar"
+    with pytest.raises(BackendError) as e:
+        get_geometric("gedi", BackendConfig(geometric="gedi", gedi_checkpoint=str(missing)))
+    assert str(missing) in str(e.value) and "github.com/fabiopoiesi/gedi" in str(e.value)
+    with pytest.raises(BackendError, match="<unset>"):
+        get_geometric("gedi", BackendConfig(geometric="gedi"))
+
+
+def test_fpfh_shape_and_rotation_invariance():
+    from bopbench.stages.backends.pointcloud import estimate_normals
+
+    geo = get_geometric("fpfh")
+    p = _cloud(800)
+    n = estimate_normals(p, 15.0, towards=np.array([0.0, 0.0, 500.0]))
+    a = geo.describe(p, n, p[:20], 40.0)
+    assert a.shape == (20, 33)
+    np.testing.assert_allclose(a.reshape(20, 3, 11).sum(axis=2), 200.0, rtol=1e-3)
+    R = random_rotation(np.random.default_rng(2))
+    b = geo.describe(p @ R.T, n @ R.T, p[:20] @ R.T, 40.0)
+    np.testing.assert_allclose(a, b, atol=1e-2)
+    with pytest.raises(BackendError, match="radius_mm"):
+        geo.describe(p, n, p[:2], 0.0)

@@ -62,6 +62,7 @@ class Renderer:
         self.znear = float(znear)
         self.zfar = float(zfar)
         self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        _keep_egl_display(self._renderer)
         self._scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.full(3, 0.5))
         self._meshes: dict = {}
         self._cam_node = None
@@ -227,9 +228,7 @@ class Renderer:
             self.znear, self.zfar = saved
 
     def is_alive(self) -> bool:
-        """Whether this renderer's GL context still works: pyrender's EGL back-end terminates
-        the display shared by every renderer of the process when any one is closed or
-        garbage-collected, which kills the others."""
+        """Whether this renderer can still render (not closed, its GL context current-able)."""
         if self._renderer is None:
             return False
         try:
@@ -242,6 +241,28 @@ class Renderer:
         if self._renderer is not None:
             self._renderer.delete()
             self._renderer = None
+
+
+def _keep_egl_display(offscreen) -> None:
+    """Make closing (or garbage-collecting) this renderer destroy only its own EGL context.
+
+    pyrender's EGL back-end calls ``eglTerminate`` on the display every renderer of the process
+    shares, which kills all the other live renderers (their next call fails with
+    EGL_BAD_DISPLAY). Leaving the display initialised costs nothing.
+    """
+    plat = getattr(offscreen, "_platform", None)
+    if plat is None or not hasattr(plat, "_egl_display"):
+        return  # not the EGL platform
+
+    def delete_context():
+        from OpenGL.EGL import eglDestroyContext
+
+        if plat._egl_display is not None and plat._egl_context is not None:
+            eglDestroyContext(plat._egl_display, plat._egl_context)
+        plat._egl_context = None
+        plat._egl_display = None
+
+    plat.delete_context = delete_context
 
 
 _local = threading.local()

@@ -43,7 +43,7 @@ def format_table(res: dict) -> str:
     keys = [pre] + [f"{pre}_{m.upper()}" for m in ("vsd", "mssd", "mspd") if not (det and m == "vsd")]
     if det and res.get("AP_MSSD_mm") is not None:
         keys.append("AP_MSSD_mm")
-    width = max(len(k) for k in keys)
+    width = max(len(k) for k in keys + ["mean_time"])
     for k in keys:
         mark = ""
         m = k.split("_", 1)[1].lower() if "_" in k else None

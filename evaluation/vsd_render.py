@@ -34,10 +34,10 @@ _DEAD: list = []
 def get_vsd_renderer(width: int, height: int):
     """:func:`vsd_renderer` of this size, cached per thread and kept for the life of the process.
 
-    Kept, not closed: closing a pyrender EGL renderer terminates the shared EGL display and so
-    breaks every other live renderer of the process; reusing one also saves its set-up and the
-    upload of meshes already added (keys name the dataset and object). A cached renderer killed
-    that way by someone else's renderer is replaced."""
+    Reused across evaluations: that saves its set-up and the upload of the meshes already added
+    (keys name the dataset and object). One that no longer works (closed, or its GL context lost)
+    is replaced; the old object is kept referenced so that its finaliser never runs against the
+    context that is current then."""
     cache = getattr(_local, "renderers", None)
     if cache is None:
         cache = _local.renderers = {}
@@ -45,7 +45,7 @@ def get_vsd_renderer(width: int, height: int):
     ren = cache.get(key)
     if ren is None or not ren.is_alive():  # another renderer's close() ended the EGL display
         if ren is not None:
-            _DEAD.append(ren)  # never collected: its finaliser would act on the new context
+            _DEAD.append(ren)  # never collected (see the docstring)
         ren = cache[key] = vsd_renderer(*key)
     return ren
 

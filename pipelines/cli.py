@@ -197,6 +197,7 @@ def _execute(opts, allow_failures: bool) -> tuple[int, object]:
         from bopbench.pipelines.tracking import default_tracking_uri
 
         print(f"\ntracked: parent run {run.parent_run_id} in {opts.tracking_uri or default_tracking_uri(opts.out_dir)}")
+    sys.stdout.flush()  # the table first, whatever a library does at exit
     if run.n_failed and not allow_failures:
         print(f"{run.n_failed} image(s) failed; exit 1 (use --allow-failures to accept)", file=sys.stderr)
         return 1, run
@@ -261,7 +262,7 @@ def cmd_bench(a) -> int:
 
             path = build_report(opts.tracking_uri or default_tracking_uri(opts.out_dir), opts.experiment,
                                 run.parent_run_id, out_dir=Path(opts.out_dir) / "report", dataset_root=root)
-            print(f"report: {Path(path).resolve()}  (all tracked runs: make report; MLflow UI: make ui)")
+            print(f"report: {Path(path).resolve()}  (all tracked runs: make report; MLflow UI: make ui)", flush=True)
         except Exception as exc:  # the table, CSVs and tracked runs are there already
             print(f"report failed ({type(exc).__name__}: {exc}); the runs are tracked, retry with `make report`",
                   file=sys.stderr)

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from bopbench.pipelines.cache import digest, file_digest, node_key
+from bopbench.pipelines.code_version import stage_code_version
 from bopbench.pipelines.nodes import (STAGE_VERSIONS, NodeContext, NodeSpec, ingestion_node, matching_node, nms_node,
                                       query_caching_node, refinement_node, target_features_node)
 from bopbench.stages.config import MethodConfig
@@ -56,7 +57,7 @@ def stage_config(stage: str, cfg: MethodConfig) -> dict:
 
 
 def key_for(stage: str, cfg: MethodConfig, inputs: list[str], seed: int | None = None) -> str:
-    return node_key(stage, STAGE_VERSIONS[stage], stage_config(stage, cfg), inputs, seed)
+    return node_key(stage, stage_code_version(stage, STAGE_VERSIONS[stage]), stage_config(stage, cfg), inputs, seed)
 
 
 def arrays_digest(arrays: dict[str, np.ndarray]) -> str:

@@ -41,7 +41,9 @@ from bopbench.core.errors import BackendError, BopbenchError, DataError
 from bopbench.pipelines.cache import Cache
 from bopbench.stages.config import MethodConfig
 
-# Code version of each stage: bump to invalidate its cache entries (and its dependants').
+# The pipeline's own version of each stage's node (its value layout): bump to invalidate its
+# cache entries and its dependants'. The stage's source code is versioned automatically
+# (code_version.stage_code_version); both enter the key.
 STAGE_VERSIONS = {
     "ingestion": "1",
     "candidates": "1",

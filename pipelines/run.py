@@ -29,6 +29,7 @@ import numpy as np
 from bopbench.core.errors import ConfigError, DataError
 from bopbench.pipelines import dag
 from bopbench.pipelines.cache import Cache, node_key
+from bopbench.pipelines.code_version import stage_code_version
 from bopbench.pipelines.config import config_to_dict
 from bopbench.pipelines.nodes import ONLINE_STAGES, STAGE_VERSIONS, NodeContext, StageSet
 from bopbench.pipelines.scheduling import Executor
@@ -267,7 +268,8 @@ def run_benchmark(opts: RunOptions) -> RunResult:
                 # the key covers what the online stages read (the masks, objects, counts),
                 # not the segmentation times, which only enter the CSV's time column
                 content = {n: a for n, a in arrays.items() if not n.startswith("seg_time")}
-                k = node_key("candidates", STAGE_VERSIONS["candidates"], {}, [dag.arrays_digest(content)])
+                k = node_key("candidates", stage_code_version("candidates", STAGE_VERSIONS["candidates"]), {},
+                             [dag.arrays_digest(content)])
                 if not cache.has(k):
                     cache.put(k, arrays, {"key": k, "stage": "candidates", "unit": list(im), "ok": True})
                 cand_keys[ens][im] = k

@@ -43,7 +43,10 @@ class QueryConfig:
     # descriptor computed on that view's visible surface only (as a target sees it; FPFH is not robust
     # to the missing far side); "model": one descriptor on the whole-model cloud (as the paper does with GeDi)
     geo_source: str = "views"
-    vis_rotations: int = 1  # 1 (paper) | 2 | 4: average each view's visual map over 90-degree rotations (= target.vis_rotations)
+    # 1 (paper) | 2 | 4: average each view's visual map over 90-degree rotations of the crop (must equal
+    # target.vis_rotations). 4 (default): XFeat descriptors are not rotation invariant, and the views'
+    # fixed "up" rarely matches a target's in-plane rotation (DINOv2 is more tolerant)
+    vis_rotations: int = 4
 
 
 @dataclass(frozen=True)
@@ -58,7 +61,7 @@ class TargetConfig:
     depth_outlier_rel: float = 1.0  # drop masked depth farther than this * diameter from the median
     mask_background: bool = True  # black out crop pixels outside the mask (query renders have a black background)
     min_points: int = 3  # fewer feature points than this -> EmptyTargetError
-    vis_rotations: int = 1  # 1 (paper) | 2 | 4: average the crop's visual map over 90-degree rotations
+    vis_rotations: int = 4  # 1 (paper) | 2 | 4: average the crop's visual map over 90-degree rotations (= query's)
 
 
 @dataclass(frozen=True)
@@ -76,10 +79,10 @@ class MatchingConfig:
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)
     batch_size: int = 10000
-    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 = the H best mutually distinct
+    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 (default 5) = the H best mutually distinct
     # hypotheses are each refined and the best S_final kept (helps texture-less objects whose wrong
     # "flipped" poses can out-score the right one on ambiguous correspondences)
-    n_hypotheses: int = 1
+    n_hypotheses: int = 5
 
 
 @dataclass(frozen=True)

@@ -56,7 +56,8 @@ class QueryFeatures:
         vis_pca_mean (Dv,), vis_pca_components (n_scales * geo_dim, Dv): the visual PCA.
         geo_pca_mean (n_scales, Dg), geo_pca_components (n_scales, geo_dim, Dg): per-scale PCA.
         geo_radii_mm (n_scales,), geo_voxel_mm, normal_radius_mm: geometry parameters that the
-            targets reuse; crop_size: visual crop size of the views.
+            targets reuse; crop_size: visual crop size of the views; vis_rotations: 90-degree
+            rotations each view's visual map was averaged over (targets must use the same).
         view_counts (N,) int32: views in which each kept point is visible.
         n_raw: |P_Q^raw|; n_visible: points seen in >= V views (before subsampling);
         n_views: views in which the object was rendered.
@@ -77,6 +78,7 @@ class QueryFeatures:
     geo_voxel_mm: float
     normal_radius_mm: float
     crop_size: int
+    vis_rotations: int
     view_counts: np.ndarray
     n_raw: int
     n_visible: int
@@ -204,6 +206,10 @@ def query_features(
         raise ConfigError(f"query.image_size: the renderer is {renderer.width}x{renderer.height}; expected {S}x{S}")
     if cfg.view_weight not in ("cosine", "uniform"):
         raise ConfigError(f"query.view_weight: unknown {cfg.view_weight!r}; known: cosine, uniform")
+    if cfg.geo_source not in ("views", "model"):
+        raise ConfigError(f"query.geo_source: unknown {cfg.geo_source!r}; known: model, views")
+    if cfg.vis_rotations not in (1, 2, 4):
+        raise ConfigError(f"query.vis_rotations: must be 1, 2 or 4; got {cfg.vis_rotations!r}")
     d = float(obj.diameter)
     if not d > 0:
         raise DataError(f"query_features: obj {obj.obj_id}: diameter must be > 0 mm; got {d}")
@@ -223,8 +229,6 @@ def query_features(
     K = np.array([[f, 0.0, (S - 1) / 2.0], [0.0, f, (S - 1) / 2.0], [0.0, 0.0, 1.0]])
     dist = f * d / (cfg.object_fill * S)
     tol = cfg.visibility_tol_rel * d
-    if cfg.geo_source not in ("views", "model"):
-        raise ConfigError(f"query.geo_source: unknown {cfg.geo_source!r}; known: model, views")
     from_views = cfg.geo_source == "views"
     voxel = cfg.geo_voxel_rel * d
     normal_radius = cfg.normal_radius_rel * d
@@ -339,6 +343,7 @@ def query_features(
         geo_voxel_mm=float(voxel),
         normal_radius_mm=float(normal_radius),
         crop_size=int(cfg.crop_size),
+        vis_rotations=int(cfg.vis_rotations),
         view_counts=counts[keep].astype(np.int32),
         n_raw=int(n_raw),
         n_visible=n_visible,

@@ -192,6 +192,12 @@ def target_features(
             f"target_features: backends ({visual.name}, {geometric.name}) differ from the query's "
             f"({query.visual_backend}, {query.geometric_backend}) for obj {query.obj_id}"
         )
+    q_rot = int(getattr(query, "vis_rotations", 1))
+    if int(cfg.vis_rotations) != q_rot:
+        raise DataError(
+            f"target.vis_rotations = {cfg.vis_rotations} differs from the query's query.vis_rotations = {q_rot} "
+            f"(obj {query.obj_id}); set both to the same value"
+        )
     H, W = depth.shape
     m = _as_mask(mask, depth.shape)
     if not m.any():

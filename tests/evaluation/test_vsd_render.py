@@ -63,18 +63,23 @@ class TestDepth:
         r.add_mesh("q", two_sided(quad()))
         R, t = tilted_pose()
         d = r.render_depth("q", R, t, K)
-        r.close()  # this ends the EGL display that every renderer of the process shares
+        r.close()
         inside = d > 0
         assert np.median(np.abs(d[inside] - plane_depth(R, t)[inside])) > 0.05
 
-    def test_cached_renderer_survives_another_renderer_closing(self):
-        first = get_vsd_renderer(W, H)
+    def test_closing_a_renderer_leaves_the_others_working(self):
         from bopbench.core.renderer import Renderer
 
-        Renderer(8, 8).close()
-        assert not first.is_alive()
+        first = get_vsd_renderer(W, H)
+        Renderer(8, 8).close()  # pyrender alone would terminate the EGL display shared by all
+        assert first.is_alive() and get_vsd_renderer(W, H) is first
+        first.add_mesh("q", two_sided(quad()))
+        assert (first.render_depth("q", np.eye(3), np.array([0.0, 0, 500]), K) > 0).any()
+
+    def test_a_closed_cached_renderer_is_replaced(self):
+        get_vsd_renderer(W, H).close()
         again = get_vsd_renderer(W, H)
-        assert again is not first and again.is_alive()
+        assert again.is_alive()
         again.add_mesh("q", two_sided(quad()))
         assert (again.render_depth("q", np.eye(3), np.array([0.0, 0, 500]), K) > 0).any()
 

@@ -15,6 +15,7 @@ from bopbench.core.errors import DataError
 from bopbench.datasets.results import read_results_csv
 from bopbench.pipelines.cache import Cache, node_key, stage_of
 from bopbench.pipelines.config import build_config
+from bopbench.pipelines.nodes import ONLINE_STAGES
 from bopbench.pipelines.run import failure_summary, parse_ensembles, run_benchmark
 
 
@@ -165,3 +166,22 @@ class TestFailures:
 def _poses(path):
     return sorted((e.scene_id, e.im_id, e.obj_id, round(e.score, 9), tuple(np.round(e.R.ravel(), 9)),
                    tuple(np.round(e.t, 6))) for e in read_results_csv(path))
+
+
+class TestCodeVersion:
+    def test_source_digest_ignores_docs_not_code(self):
+        from bopbench.pipelines.code_version import source_digest
+
+        src = 'def f(x):\n    """Doc."""\n    return x + 1  # one\n'
+        assert source_digest(src) == source_digest('def f(x):\n    """Other doc."""\n\n    return (x + 1)\n')
+        assert source_digest(src) != source_digest('def f(x):\n    """Doc."""\n    return x + 2\n')
+
+    def test_stage_versions_follow_imports(self):
+        from bopbench.pipelines.code_version import STAGE_MODULES, module_closure, stage_code_version
+
+        m = module_closure(STAGE_MODULES["matching"])
+        assert {"bopbench.stages.matching", "bopbench.core.transforms"} <= set(m)
+        assert "bopbench.stages.config" not in m and "bopbench.stages.nms" not in m
+        assert "bopbench.stages.backends.xfeat" in module_closure(STAGE_MODULES["query_caching"])
+        versions = {s: stage_code_version(s) for s in STAGE_MODULES}
+        assert len({versions[s] for s in ONLINE_STAGES}) == 4 and stage_code_version("nms", "2") != versions["nms"]

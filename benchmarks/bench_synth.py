@@ -2,7 +2,9 @@
 
 1. The default preset (what `make bench` generates first), seed 0, in a temporary folder:
    wall and CPU seconds, seconds per image, and the ratio to the 2-minute budget.
-2. Silhouettes (the unoccluded mask of every instance and the visible-instance label map), side
+2. The colour pass (objects + table, lit), side by side on the same views: the generator's
+   single-sample renderer against a 4x-multisampled one (``core.renderer.get_renderer``).
+3. Silhouettes (the unoccluded mask of every instance and the visible-instance label map), side
    by side on the same views: the generator's grouped depth passes
    (``synth_scenes._silhouettes``: instances with disjoint projected boxes share a pass) against
    one pass per instance (``Renderer.render(masks=True)``); the masks are checked equal.
@@ -26,6 +28,7 @@ BUDGET_S = 120.0
 def main() -> None:
     import numpy as np
 
+    from bopbench.core.renderer import get_renderer
     from bopbench.datasets import synth
     from bopbench.datasets import synth_models as sm
     from bopbench.datasets import synth_scenes as ss
@@ -58,6 +61,23 @@ def main() -> None:
                 objects = [(("bench_synth", pl.obj_id), view.R_w2c @ pl.R_m2w, view.R_w2c @ pl.t_m2w + view.t_w2c)
                            for pl in placements]
                 cases.append((objects, [pl.hull_world for pl in placements], view))
+        msaa = get_renderer(ss.WIDTH, ss.HEIGHT)
+        table = ss.table_mesh(0)
+        for oid, mesh in meshes.items():
+            ss.upload_mesh(msaa, ("bench_synth", oid), mesh)
+        for r in (renderer, msaa):
+            ss.upload_mesh(r, ("bench_synth", "table"), table)
+        times = {}
+        for name, r in (("4x MSAA", msaa), ("single-sample", renderer)):
+            t0 = time.perf_counter()
+            for o, _, v in cases:
+                r.render(o + [(("bench_synth", "table"), v.R_w2c, v.t_w2c)], K, color=True, depth=True,
+                         light_intensity=v.light_intensity, ambient=v.ambient, light_dir_cam=v.light_dir_cam)
+            times[name] = time.perf_counter() - t0
+        print(f"\ncolour pass of {len(cases)} views (objects + table):")
+        print(f"{'':<22} {'wall s':>8} {'ms/view':>8} {'x MSAA':>8}")
+        for name, t in times.items():
+            print(f"{name:<22} {t:>8.2f} {1000 * t / len(cases):>8.1f} {t / times['4x MSAA']:>8.2f}")
         t0 = time.perf_counter()
         grouped = [ss._silhouettes(renderer, o, h, v, K) for o, h, v in cases]
         t_grouped = time.perf_counter() - t0

@@ -10,7 +10,9 @@
 
 Objects are procedural (``synth_models``), scenes are rendered with the project renderer
 (``synth_scenes``), detections come from simulated segmenters (``synth_segmenters``). The
-output is a pure function of (seed, preset, GENERATOR_VERSION): the same bytes every time.
+output is a pure function of (seed, preset, GENERATOR_VERSION): the same bytes every time on
+one software stack (the OpenGL rasteriser, e.g. Mesa's llvmpipe, decides the rendered pixels;
+another driver or version may differ in edge pixels).
 """
 from __future__ import annotations
 

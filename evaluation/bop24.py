@@ -155,8 +155,8 @@ def evaluate_bop24(dataset, estimates, metrics=DETECTION_METRICS, workers: int =
 
 def _score(dataset, jobs, results, metrics, settings) -> dict:
     diameters = {o: float(dataset.objects[o].diameter) for o in dataset.obj_ids}
-    names = [n for n, (m, _) in _thresholds(settings).items() if m in metrics]
     ths = _thresholds(settings)
+    names = [n for n, (m, _) in ths.items() if m in metrics]
     vmin = settings.visib_gt_min
     n_gt = {o: 0 for o in dataset.obj_ids}  # targets: GT with visib_fract >= visib_gt_min
     # Per score name and object: lists (over estimates, in visiting order) of score, status.
@@ -172,7 +172,7 @@ def _score(dataset, jobs, results, metrics, settings) -> dict:
         else:
             gt_obj, gt_visib = ie.gt_obj, ie.gt_visib
         for o, v in zip(gt_obj.tolist(), gt_visib.tolist()):
-            if v >= vmin:
+            if v >= vmin and o in n_gt:  # (a GT object missing from models_info is not scored)
                 n_gt[o] += 1
         if ie is None:
             continue

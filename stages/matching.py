@@ -42,6 +42,10 @@ MIN_EDGE_REL = 1e-3
 MIN_AREA_REL = 1e-4
 #: hypotheses scored per GEMM chunk (keeps the (chunk, |C|) distance block in cache).
 SCORE_CHUNK = 256
+#: hypotheses kept per batch for the selection of ``n_hypotheses`` distinct ones, and what "distinct" means.
+POOL_PER_BATCH = 2048
+HYP_DIST_REL = 0.1
+HYP_ANGLE_DEG = 15.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -379,7 +383,7 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
 
         best_score, best_R, best_t, best_tri = -1.0, None, None, None
         n_hyp = max(1, int(getattr(cfg, "n_hypotheses", 1)))
-        pool: list[tuple[float, np.ndarray]] = []  # (score, triplet) candidates for n_hypotheses > 1
+        pool: list[tuple] = []  # (scores, R, t, triplets) per batch (centred frames), for n_hypotheses > 1
         n_valid = 0
         t_score = 0.0
         remaining = int(cfg.ransac_iterations)
@@ -410,9 +414,10 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
             j = int(torch.argmax(scores))
             if float(scores[j]) > best_score:
                 best_score, best_tri = float(scores[j]), ci[j].numpy().copy()
-            if n_hyp > 1:
-                top = torch.topk(scores, min(len(scores), 8 * n_hyp)).indices
-                pool.extend(zip(scores[top].tolist(), [c.numpy().copy() for c in ci[top]]))
+            if n_hyp > 1:  # the best POOL_PER_BATCH of this batch, for the distinct-hypotheses selection
+                top = torch.topk(scores, min(len(scores), POOL_PER_BATCH)).indices
+                pool.append((scores[top].numpy().astype(np.float64), R[top].double().numpy(),
+                             t[top].double().numpy(), ci[top].numpy()))
 
     if best_tri is None:
         return _invalid(f"no valid triplet among {n_drawn} sampled (edge ratio >= {cfg.edge_ratio_min}, "
@@ -424,8 +429,8 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
     s_feat, ratio, n_in, n_in_corr = pose_scores(R64, t64, p_t, p_q, *corr_np, n_t, tau)
     hyp = {}
     if n_hyp > 1:
-        hyp = _distinct_hypotheses(pool, R64, t64, s_feat, ratio, n_hyp, p_t, p_q, corr_np, n_t, tau, diameter,
-                                   cfg.score)
+        hyp = _distinct_hypotheses(pool, c_t, c_q, R64, t64, s_feat, ratio, n_hyp, p_t, p_q, corr_np, n_t, tau,
+                                   diameter)
     return CoarsePose(
         **hyp,
         R=R64, t=t64, score=s_feat if cfg.score == "feature" else ratio, s_feat=s_feat, inlier_ratio=ratio,
@@ -437,19 +442,27 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
     )
 
 
-def _distinct_hypotheses(pool, R0, t0, s0, r0, n_hyp, p_t, p_q, corr, n_t, tau, diameter, kind) -> dict:
-    """The ``n_hyp`` best hypotheses (the winner first) that differ pairwise by > 0.1 x diameter
-    in translation or > 15 deg in rotation, re-estimated in float64."""
-    from bopbench.core.transforms import rotation_angle_deg
+def _distinct_hypotheses(pool, c_t, c_q, R0, t0, s0, r0, n_hyp, p_t, p_q, corr, n_t, tau, diameter) -> dict:
+    """The ``n_hyp`` best hypotheses (the winner first), pairwise distinct: more than
+    ``HYP_DIST_REL`` x diameter apart in translation or ``HYP_ANGLE_DEG`` in rotation; each
+    re-estimated from its triplet in float64 and scored with :func:`pose_scores`."""
+    scores = np.concatenate([p[0] for p in pool])
+    Rc = np.concatenate([p[1] for p in pool])
+    tc = np.concatenate([p[2] for p in pool]) + c_t - np.einsum("bij,j->bi", Rc, c_q)  # original frames
+    tris = np.concatenate([p[3] for p in pool])
+    cos_min = np.cos(np.radians(HYP_ANGLE_DEG))
+
+    def distinct_from(R, t):
+        cos = (np.einsum("bij,ij->b", Rc, R) - 1.0) / 2.0  # cos of the rotation angle between Rc[b] and R
+        return (np.linalg.norm(tc - t, axis=1) > HYP_DIST_REL * diameter) | (cos < cos_min)
 
     Rs, ts, sf, ir = [R0], [t0], [s0], [r0]
-    for _, tri in sorted(pool, key=lambda st: -st[0]):
-        if len(Rs) >= n_hyp:
-            break
-        R, t = kabsch(p_q[corr[1][tri]], p_t[corr[0][tri]])
-        if any(np.linalg.norm(t - tk) <= 0.1 * diameter and rotation_angle_deg(R, Rk) <= 15.0
-               for Rk, tk in zip(Rs, ts)):
-            continue
+    left = distinct_from(R0, t0)
+    while len(Rs) < n_hyp and left.any():
+        j = int(np.argmax(np.where(left, scores, -np.inf)))
+        R, t = kabsch(p_q[corr[1][tris[j]]], p_t[corr[0][tris[j]]])
+        left[j] = False
+        left &= distinct_from(R, t)
         f, r, *_ = pose_scores(R, t, p_t, p_q, *corr, n_t, tau)
         Rs.append(R), ts.append(t), sf.append(f), ir.append(r)
     return dict(hyp_R=np.stack(Rs), hyp_t=np.stack(ts), hyp_s_feat=np.asarray(sf, np.float64),

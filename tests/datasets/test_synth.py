@@ -17,7 +17,6 @@ from scipy.spatial import ConvexHull, cKDTree
 from scipy.spatial.distance import cdist
 
 from bopbench.core.errors import ConfigError, DataError
-from bopbench.core.mesh import load_ply
 from bopbench.core.rle import mask_bbox, rle_to_mask
 from bopbench.datasets import synth, synth_models
 from bopbench.datasets.bop import BopDataset

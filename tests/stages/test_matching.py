@@ -175,3 +175,19 @@ class TestPieces:
         query, target, *_ = make_problem(4)
         c = coarse_pose(target, query, replace(MatchingConfig(), ransac_iterations=3000), seed=1)
         assert np.linalg.det(c.R) == pytest.approx(1.0, abs=1e-9)
+
+
+def test_n_hypotheses_are_distinct_and_the_winner_first():
+    query, target, R, t, diam = make_problem(2)
+    c = coarse_pose(target, query, MatchingConfig(n_hypotheses=4), seed=0)
+    assert c.valid and 2 <= len(c.hyp_R) <= 4 and c.hyp_t.shape == (len(c.hyp_R), 3)
+    np.testing.assert_array_equal(c.hyp_R[0], c.R)
+    np.testing.assert_array_equal(c.hyp_t[0], c.t)
+    assert c.hyp_s_feat[0] == c.s_feat and (c.hyp_s_feat[1:] <= c.s_feat + 1e-9).all()
+    for i in range(len(c.hyp_R)):
+        for j in range(i):
+            assert (rotation_angle_deg(c.hyp_R[i], c.hyp_R[j]) > 15.0
+                    or np.linalg.norm(c.hyp_t[i] - c.hyp_t[j]) > 0.1 * diam)
+    assert CoarsePose.from_arrays(c.to_arrays()) == c
+    one = coarse_pose(target, query, MatchingConfig(n_hypotheses=1), seed=0)
+    assert len(one.hyp_R) == 0 and CoarsePose.from_arrays(one.to_arrays()) == one

@@ -145,3 +145,21 @@ class TestFinalScore:
         assert icp_only.s_final == pytest.approx(base.s_icp)
         fine_only = refined_pose(coarse, target, query, replace(RefinementConfig(), alpha=0.0, gamma=0.0))
         assert fine_only.s_final == pytest.approx(base.s_fine)
+
+
+def test_several_hypotheses_keep_the_best_final_score(scene):
+    """matching.n_hypotheses > 1: each hypothesis is refined, the best S_final wins (here the second,
+    correct one, although the wrong first one has the higher coarse score)."""
+    query, target, R, t, diam, corr = scene
+    wrong_R = axis_angle_to_R(np.array([0.0, 1.0, 0.0]), np.radians(90.0)) @ R
+    right_R = axis_angle_to_R(np.array([1.0, 0.0, 0.0]), np.radians(4.0)) @ R
+    coarse = replace(make_coarse(wrong_R, t, corr, diam, s_feat=0.4),
+                     hyp_R=np.stack([wrong_R, right_R]), hyp_t=np.stack([t, t + 2.0]),
+                     hyp_s_feat=np.array([0.4, 0.3]), hyp_inlier_ratio=np.array([0.45, 0.35]))
+    r = refined_pose(coarse, target, query, RefinementConfig())
+    assert rotation_angle_deg(r.R, R) < 2.0 and r.s_coarse == 0.3
+    single = refined_pose(replace(coarse, hyp_R=coarse.hyp_R[:1], hyp_t=coarse.hyp_t[:1],
+                                  hyp_s_feat=coarse.hyp_s_feat[:1], hyp_inlier_ratio=coarse.hyp_inlier_ratio[:1]),
+                          target, query, RefinementConfig())
+    assert rotation_angle_deg(single.R, R) > 45.0 and single.s_final < r.s_final
+    assert CoarsePose.from_arrays(coarse.to_arrays()) == coarse

@@ -127,7 +127,7 @@ def main() -> None:
     print(f"machine: {os.cpu_count()} CPU cores, torch threads {torch.get_num_threads()}, "
           f"load average {os.getloadavg()[0]:.1f} (the CPU may be shared: timings are upper bounds)")
     print(f"config: {cfg.backends.visual} + {cfg.backends.geometric}, RANSAC {cfg.matching.ransac_iterations} "
-          f"iterations (top-up to {cfg.matching.ransac_min_valid} valid, max {cfg.matching.ransac_max_iterations}), "
+          f"iterations (top-up to {cfg.matching.ransac_min_valid} valid, max x{cfg.matching.ransac_max_factor}), "
           f"k = {cfg.matching.k}, hypotheses refined {cfg.matching.n_hypotheses}, M = N + "
           f"{cfg.ingestion.extra_masks}, segmenter {seg}")
     vis = get_visual(cfg.backends.visual, cfg.backends)

@@ -35,7 +35,7 @@ from bopbench.datasets.writer import (write_camera_json, write_depth_png, write_
                                       write_rgb, write_scene_camera, write_scene_gt, write_scene_gt_info,
                                       write_targets)
 
-GENERATOR_VERSION = "3"
+GENERATOR_VERSION = "4"
 DATASET_NAME = "synth"
 SPLIT = "test"
 # mm per raw depth unit in the depth PNGs (0.1 mm: up to 6.5 m fits 16 bits)
@@ -215,6 +215,19 @@ def generator_renderer():
             _DEAD_RENDERERS.append(r)
         r = _local.renderer = Renderer(ss.WIDTH, ss.HEIGHT, msaa=False)
     return r
+
+
+def is_current(dataset_path: Path, seed: int = 0, preset: str = "default") -> bool:
+    """True if ``dataset_path`` (``out_dir/synth``) holds a complete dataset written by this
+    generator version with this seed and preset, i.e. what ``generate`` would write again
+    (read from its ``dataset_info.md``); False if absent, incomplete or made otherwise."""
+    path = Path(dataset_path)
+    info = path / "dataset_info.md"
+    if not (info.is_file() and (path / f"{SPLIT}_targets_bop24.json").is_file()):
+        return False
+    lines = set(info.read_text(encoding="utf-8").splitlines())
+    return {f"- generator: bopbench.datasets.synth version {GENERATOR_VERSION}", f"- seed: {int(seed)}",
+            f"- preset: {preset}"} <= lines and all(detections_path(path, n).is_file() for n in SEGMENTER_NAMES)
 
 
 def detections_path(dataset_path: Path, segmenter: str) -> Path:

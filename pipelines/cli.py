@@ -109,8 +109,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print one JSON object on stdout (no progress bar)")
 
     p = sub.add_parser("bench", help="what `make bench` runs: the ensemble comparison table",
-                       description="On the synthetic dataset (generated if absent): each simulated segmenter "
-                       "alone and their union. With --dataset NAME: on BOP_ROOT/NAME.")
+                       description="On the synthetic dataset (generated if absent; config freezev2-fast unless "
+                       "--config): each simulated segmenter alone and their union. With --dataset NAME: on "
+                       "BOP_ROOT/NAME, each segmenter of --segmentation a,b alone and their union. Prints the "
+                       "table of AR and FPS per ensemble, then builds the report of this bench.")
     p.add_argument("--dataset", default="synth")
     p.add_argument("--synth-root", type=Path, default=Path("./data/synth-default"),
                    help="where the synthetic dataset lives (SYNTH_ROOT/synth)")

@@ -71,10 +71,10 @@ class MatchingConfig:
     k: int = 10
     ransac_iterations: int = 10000  # triplets sampled (paper)
     # top-up: while fewer than ransac_min_valid triplets have passed the pruning, keep sampling batches,
-    # up to ransac_max_iterations triplets in all (0 = the paper's fixed budget). With weak features
-    # (XFeat + FPFH on texture-less parts) < 1 % of the triplets survive the pruning.
+    # up to ransac_max_factor x ransac_iterations triplets in all (ransac_min_valid = 0: the paper's fixed
+    # budget). With weak features (XFeat + FPFH on texture-less parts) < 1 % of the triplets survive the pruning.
     ransac_min_valid: int = 1000
-    ransac_max_iterations: int = 100000
+    ransac_max_factor: int = 10
     tau_inlier_rel: float = 0.03  # x diameter
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)

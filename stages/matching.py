@@ -59,7 +59,7 @@ class CoarsePose:
         n_inliers: target points with at least one inlier correspondence; n_inlier_corr: inlier correspondences.
         n_target_points / n_query_points / n_correspondences: |P_T^sparse|, |P_Q|, |C|.
         iterations: triplets sampled (``ransac_iterations``, more when topped up to ``ransac_min_valid``
-            valid ones, at most ``ransac_max_iterations``); n_valid_hypotheses: triplets that passed
+            valid ones, at most ``ransac_max_factor`` x ``ransac_iterations``); n_valid_hypotheses: triplets that passed
             pruning and were scored.
         seconds: wall time of the whole stage; seconds_scoring: of the hypothesis scoring only.
         valid: False for degenerate input (too few points, no valid triplet); then score = 0.
@@ -388,7 +388,7 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         t_score = 0.0
         remaining = int(cfg.ransac_iterations)
         min_valid = int(getattr(cfg, "ransac_min_valid", 0))
-        extra = max(0, int(getattr(cfg, "ransac_max_iterations", 0)) - remaining)
+        extra = max(0, int(getattr(cfg, "ransac_max_factor", 1)) - 1) * remaining
         bs = max(1, int(cfg.batch_size))
         n_drawn = 0
         while remaining > 0 or (n_valid < min_valid and extra > 0):

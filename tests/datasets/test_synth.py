@@ -387,6 +387,24 @@ def test_deterministic_bytes(synth_root, tmp_path, capsys):
     assert h["test/000001/rgb/000000.png"] != first["test/000001/rgb/000000.png"]
 
 
+def test_is_current(synth_root, tmp_path):
+    path = synth_root / "synth"
+    assert synth.is_current(path, seed=SEED, preset="tiny")
+    assert not synth.is_current(path, seed=SEED + 1, preset="tiny")
+    assert not synth.is_current(path, seed=SEED, preset="default")
+    assert not synth.is_current(tmp_path / "synth")
+    import shutil
+
+    copy = shutil.copytree(path, tmp_path / "synth")
+    assert synth.is_current(copy, seed=SEED, preset="tiny")
+    info = copy / "dataset_info.md"
+    info.write_text(info.read_text().replace(f"version {synth.GENERATOR_VERSION}", "version 0"))
+    assert not synth.is_current(copy, seed=SEED, preset="tiny")  # an older generator made it
+    shutil.copy(path / "dataset_info.md", info)
+    synth.detections_path(copy, "noisy").unlink()
+    assert not synth.is_current(copy, seed=SEED, preset="tiny")  # incomplete
+
+
 def test_info_command_summarises_the_dataset(ds, synth_root, capsys):
     """`bopbench info DIR/synth` prints objects, scenes, images, targets, instances per image and
     the visibility histogram, with the counts of the dataset on disk."""

@@ -71,7 +71,7 @@ class TestCoarsePose:
         assert np.linalg.norm(c.t - t) < 0.05 * diam
         assert c.n_inliers > 0.2 * 256
         assert 0.0 < c.score <= 1.0
-        # topped up in batches of 10 000 until >= 1000 triplets passed the pruning (or 100 000 drawn)
+        # topped up in batches of 10 000 until >= 1000 triplets passed the pruning (or 10 x 10 000 drawn)
         assert c.iterations % 10000 == 0 and 10000 <= c.iterations <= 100000
         assert c.n_valid_hypotheses >= 1000 and (c.iterations == 10000 or c.n_valid_hypotheses < 2000)
         fixed = coarse_pose(target, query, MatchingConfig(ransac_min_valid=0), seed=0)  # the paper's fixed budget

@@ -94,5 +94,7 @@ def test_errors(view):
         target_features(rgb, np.zeros_like(depth), K, mask, q, TargetConfig(), vis, geo)
     with pytest.raises(Exception, match="mode"):
         target_features(rgb, depth, K, mask, q, replace(TargetConfig(), mode="bogus"), vis, geo)
+    with pytest.raises(Exception, match="target.vis_rotations = 1 differs from the query's query.vis_rotations = 4"):
+        target_features(rgb, depth, K, mask, q, replace(TargetConfig(), vis_rotations=1), vis, geo)
     with pytest.raises(Exception, match="mask shape"):
         target_features(rgb, depth, K, mask[:10], q, TargetConfig(), vis, geo)

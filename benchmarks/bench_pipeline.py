@@ -4,9 +4,9 @@ On the tiny synthetic dataset (generated in a temporary folder), the real FreeZe
 the ``freezev2-fast`` preset (``BENCH_PIPELINE_PRESET`` to change it), no evaluation/tracking:
 
 1. cold run, warm rerun, ``matching.k`` changed rerun: wall seconds and ratios to the cold run;
-2. an ensemble comparison (a; b; a+b) on a cache that holds a and b: the union's extra cost;
-3. the online stages on a LocalCluster of 1 and of 2 workers (query caches prefilled):
-   images per second and the 2-vs-1 throughput ratio;
+2. the ensembles a; b; c, then their union on the same cache: the union's extra cost;
+3. the online stages of a; b; c on a LocalCluster of 1 and of 2 workers (query caches
+   prefilled): image-ensembles per second and the 2-vs-1 throughput ratio;
 4. seconds per image of each stage, and query caching seconds per object (cold run).
 
 Measurements side by side in one process; nothing is asserted.
@@ -57,28 +57,34 @@ def main() -> None:
         k_opts = dataclasses.replace(base, cfg=build_config(preset, [f"matching.k={1 if cfg.matching.k != 1 else 2}"]))
         krun, t_k = _timed(lambda: run_benchmark(k_opts))
         n_img = cold.results[0].n_images
-        print(f"\n{'run':<22} {'wall s':>8} {'x cold':>7} {'nodes ran':>10}")
+        t_cold_online = cold.wall_seconds["online"]
+        print(f"\n{'run':<22} {'wall s':>8} {'x cold':>7} {'online s':>9} {'x cold online':>14} {'nodes ran':>10}")
         for name, run, t in (("cold", cold, t_cold), ("warm rerun", warm, t_warm), ("matching.k changed", krun, t_k)):
-            print(f"{name:<22} {t:8.2f} {t / t_cold:7.3f} {_ran(run):10d}")
+            on = run.wall_seconds["online"]
+            print(f"{name:<22} {t:8.2f} {t / t_cold:7.3f} {on:9.2f} {on / t_cold_online:14.3f} {_ran(run):10d}")
 
-        ens_opts = dataclasses.replace(base, ensembles=[("tight",), ("bloated",)])
-        _, t_ab = _timed(lambda: run_benchmark(ens_opts))
-        union_opts = dataclasses.replace(base, ensembles=[("tight",), ("bloated",), ("tight", "bloated")])
+        ens_opts = dataclasses.replace(base, ensembles=[("tight",), ("bloated",), ("noisy",)])
+        _, t_abc = _timed(lambda: run_benchmark(ens_opts))
+        union_opts = dataclasses.replace(base, ensembles=[("tight",), ("bloated",), ("noisy",),
+                                                          ("tight", "bloated", "noisy")])
         urun, t_u = _timed(lambda: run_benchmark(union_opts))
-        print(f"\nensembles tight; bloated then + tight+bloated on the same cache: {t_ab:.2f} s, then {t_u:.2f} s "
-              f"for the union ({_ran(urun)} nodes ran: its NMS only; "
-              f"{t_u / max(t_ab, 1e-9):.3f} x the cost of the two)")
+        print(f"\nadding ensembles bloated; noisy to the cache of tight: {t_abc:.2f} s; then the union "
+              f"tight+bloated+noisy: {t_u:.2f} s ({_ran(urun)} nodes ran: its NMS only; "
+              f"{t_u / max(t_abc, 1e-9):.3f} x)")
 
-        # 1 vs 2 workers, online stages only (ingestion and query caches prefilled)
+        # 1 vs 2 workers: the online stages of the 3 single-segmenter ensembles (offline nodes prefilled);
+        # the wall time includes each worker loading its backends on its first node
         through = {}
+        n_work = 0
         for n in (1, 2):
             cache = tmp / f"cache_w{n}"
             for stage in ("ingestion", "query_caching", "candidates"):
                 shutil.copytree(tmp / "cache" / stage, cache / stage)
-            run = run_benchmark(dataclasses.replace(base, cache_dir=cache, out_dir=tmp / f"out_w{n}", workers=n))
-            through[n] = n_img / run.wall_seconds["online"]
-        print(f"\nLocalCluster online throughput: 1 worker {through[1]:.3f} img/s, 2 workers {through[2]:.3f} img/s, "
-              f"ratio 2/1 = {through[2] / through[1]:.2f}")
+            run = run_benchmark(dataclasses.replace(ens_opts, cache_dir=cache, out_dir=tmp / f"out_w{n}", workers=n))
+            n_work = 3 * n_img
+            through[n] = n_work / run.wall_seconds["online"]
+        print(f"\nLocalCluster online throughput ({n_work} image-ensembles): 1 worker {through[1]:.3f}/s, "
+              f"2 workers {through[2]:.3f}/s, ratio 2/1 = {through[2] / through[1]:.2f}")
 
         m = cold.results[0].metrics
         print(f"\nseconds per image per stage (cold, {n_img} images):")

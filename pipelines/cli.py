@@ -192,7 +192,7 @@ def _execute(opts, allow_failures: bool) -> tuple[int, object]:
             print(f"  {r.label}: {e}", file=sys.stderr)
     summary = failure_summary(run)
     if summary:
-        print("\nfailures:\n" + summary, file=sys.stderr)
+        print("\nfailed images and skipped candidates:\n" + summary, file=sys.stderr)
     if run.tracking_error:
         print(f"\ntracking failed (CSVs and evaluation are on disk): {run.tracking_error}", file=sys.stderr)
     elif opts.track:

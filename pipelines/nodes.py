@@ -59,14 +59,29 @@ _memo_lock = threading.Lock()
 _memo: dict[tuple, object] = {}
 
 
+_memo_building: dict[tuple, threading.Lock] = {}
+
+
 def memo(key: tuple, build):
-    """Per-process memo of immutable, expensive objects (datasets, backends, query features)."""
+    """Per-process memo of immutable, expensive objects (datasets, backends, query features).
+
+    Each value is built once: threads asking for the same key while it is being built wait for
+    it (building a backend twice at once is wasteful, and not every constructor is thread-safe:
+    one that swaps ``sys.stdout`` while another thread does the same can leave it swapped).
+    """
     with _memo_lock:
         if key in _memo:
             return _memo[key]
-    value = build()
-    with _memo_lock:
-        return _memo.setdefault(key, value)
+        lock = _memo_building.setdefault(key, threading.Lock())
+    with lock:
+        with _memo_lock:
+            if key in _memo:
+                return _memo[key]
+        value = build()
+        with _memo_lock:
+            _memo[key] = value
+            _memo_building.pop(key, None)
+        return value
 
 
 _pin_lock = threading.Lock()

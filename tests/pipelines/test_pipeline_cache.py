@@ -185,3 +185,22 @@ class TestCodeVersion:
         assert "bopbench.stages.backends.xfeat" in module_closure(STAGE_MODULES["query_caching"])
         versions = {s: stage_code_version(s) for s in STAGE_MODULES}
         assert len({versions[s] for s in ONLINE_STAGES}) == 4 and stage_code_version("nms", "2") != versions["nms"]
+
+
+def test_memo_builds_each_value_once_across_threads():
+    import time as _time
+
+    from bopbench.pipelines.nodes import memo
+
+    calls = []
+
+    def build():
+        calls.append(1)
+        _time.sleep(0.2)
+        return object()
+    key = ("test-memo", id(calls))
+    out = []
+    ts = [threading.Thread(target=lambda: out.append(memo(key, build))) for _ in range(4)]
+    [t.start() for t in ts]
+    [t.join() for t in ts]
+    assert len(calls) == 1 and len({id(v) for v in out}) == 1

@@ -76,6 +76,7 @@ def _run(ds, images, cands, queries, cfg, vis, geo):
     from bopbench.stages.pose_estimation import image_poses
 
     secs = {"target_features": 0.0, "matching": 0.0, "refinement": 0.0, "nms": 0.0}
+    cpu0 = time.process_time()
     ests, hits = [], []
     n_scored, t_scoring = 0, 0.0
     syms = {o: symmetry_transforms(ds.objects[o]) for o in ds.obj_ids}
@@ -99,6 +100,7 @@ def _run(ds, images, cands, queries, cfg, vis, geo):
             e = min((mssd(p.R, p.t, gt.R, gt.t, pts[gt.obj_id], syms[gt.obj_id]) for p in final
                      if p.obj_id == gt.obj_id), default=np.inf)
             hits.append(e < 0.1 * d)
+    secs["cpu"] = time.process_time() - cpu0  # process CPU seconds (all threads), incl. the MSSD check
     return secs, ests, hits, n_scored, t_scoring
 
 
@@ -151,11 +153,13 @@ def main() -> None:
     t0 = time.perf_counter()
     secs, ests, hits, n_scored, t_scoring = _run(ds, imgs, cands, queries, cfg, vis, geo)
     wall = time.perf_counter() - t0
+    cpu = secs.pop("cpu")
     pose = sum(secs.values()) / len(imgs)
     print(f"\nsparse (FreeZeV2), {len(imgs)} images, seconds per image per stage:")
     for k, v in secs.items():
         print(f"  {k:16s} {v / len(imgs):7.3f}")
-    print(f"  {'pose time':16s} {pose:7.3f}   (target <= 1.0 s; wall {wall / len(imgs):.3f} s per image)")
+    print(f"  {'pose time':16s} {pose:7.3f}   (target <= 1.0 s; wall {wall / len(imgs):.3f} s per image; "
+          f"process CPU {cpu / len(imgs):.3f} s per image, all threads)")
     print(f"  accuracy: {np.mean(hits):.3f} of {len(hits)} targets (visib >= 0.5) with MSSD < 0.1 d; "
           f"{_ar(ds, ests, imgs)}")
     print(f"RANSAC: {n_scored / max(t_scoring, 1e-9):,.0f} hypotheses scored per second "
@@ -169,6 +173,7 @@ def main() -> None:
     else:  # measured again on the subset, right beside the dense run
         s_sp, e_sp, h_sp, _, _ = _run(ds, sub, cands, queries, cfg, vis, geo)
     s_de, e_de, h_de, _, _ = _run(ds, sub, cands, queries, dense_cfg, vis, geo)
+    cpu_sp, cpu_de = s_sp.pop("cpu", cpu), s_de.pop("cpu")
     print(f"\nsparse vs dense target features, same {nd} images (seconds per image):")
     print(f"  {'stage':16s} {'sparse':>8s} {'dense':>8s} {'dense/sparse':>13s}")
     for k in s_sp:
@@ -176,6 +181,7 @@ def main() -> None:
         print(f"  {k:16s} {a:8.3f} {b:8.3f} {b / max(a, 1e-9):13.1f}")
     a, b = sum(s_sp.values()) / nd, sum(s_de.values()) / nd
     print(f"  {'pose time':16s} {a:8.3f} {b:8.3f} {b / max(a, 1e-9):13.1f}   (target: sparse >= 5x faster)")
+    print(f"  {'process CPU':16s} {cpu_sp / nd:8.3f} {cpu_de / nd:8.3f} {cpu_de / max(cpu_sp, 1e-9):13.1f}")
     print(f"  accuracy (MSSD < 0.1 d): sparse {np.mean(h_sp):.3f}  dense {np.mean(h_de):.3f} ({len(h_sp)} targets)")
     print(f"  sparse: {_ar(ds, e_sp, sub)}\n  dense:  {_ar(ds, e_de, sub)}")
 

@@ -12,7 +12,8 @@
    is written first, then the evaluation, then the MLflow child run (a tracking failure
    is reported and loses nothing).
 
-Outputs per ensemble go to ``out/<dataset>/<config>/<ensemble>/``:
+Outputs per ensemble go to ``out/<dataset>/<config>/<ensemble>/`` (``<config>-detection`` for the
+6D detection task):
 ``<method>_<dataset>-test.csv``, ``evaluation.json``, ``config.json``, ``failures.json``.
 """
 from __future__ import annotations
@@ -327,7 +328,8 @@ def _collect(opts, ds, cache, ens, images, n_all, keys, ing_keys, q_keys, seg_ti
 
     cfg = opts.cfg
     label = ensemble_label(ens)
-    out = Path(opts.out_dir) / ds.name / label_cfg / label
+    # localization and detection results of one config do not overwrite each other
+    out = Path(opts.out_dir) / ds.name / (label_cfg if cfg.task == "localization" else f"{label_cfg}-detection") / label
     out.mkdir(parents=True, exist_ok=True)
     failed: dict[tuple[int, int], str] = {}
     estimates, times = [], {}

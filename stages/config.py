@@ -90,6 +90,9 @@ class RefinementConfig:
     """ICP refinement and final score."""
 
     icp_max_iterations: int = 30
+    # with matching.n_hypotheses > 1: each hypothesis is screened with this many ICP iterations, and
+    # the best (by S_final) is refined again from its coarse pose with icp_max_iterations
+    icp_screen_iterations: int = 10
     icp_max_corr_rel: float = 0.05  # ICP correspondence distance, x diameter
     tau_icp_rel: float = 0.03  # S_ICP threshold, x diameter
     alpha: float = 1.0

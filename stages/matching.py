@@ -117,8 +117,14 @@ class CoarsePose:
 
 def _unpack(cls, d: dict[str, np.ndarray]) -> dict:
     """Turn the 0-d arrays of ``to_arrays`` back into Python scalars of the declared type."""
+    from dataclasses import MISSING
+
     out = {}
     for f in fields(cls):
+        if f.name not in d:
+            if f.default is MISSING and f.default_factory is MISSING:
+                raise DataError(f"{cls.__name__}.from_arrays: missing array {f.name!r}")
+            continue  # a field added later, with a default
         v = np.asarray(d[f.name])
         if v.ndim == 0:
             item = v.item()

@@ -189,16 +189,23 @@ def refined_pose(
     tgt_pcd = _pcd(dense)
     if method == "point_to_plane" and len(dense) >= MIN_ICP_POINTS:
         tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))
-    best = None
-    for R0, t0_, s_feat_c, ratio_c in hyps:
-        cand = _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, diameter, method, cfg)
-        if best is None or cand["s_final"] > best["s_final"]:
-            best = cand
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(dense) if len(dense) else None
+    args = (coarse, p_t, p_q, normals, dense, tgt_pcd, tree, diameter, method, cfg)
+    full = int(cfg.icp_max_iterations)
+    if len(hyps) == 1:
+        best = _refine_one(*hyps[0], *args, full)
+    else:  # screen every hypothesis with a short ICP, then refine the winner fully from its coarse pose
+        screen = min(full, max(1, int(getattr(cfg, "icp_screen_iterations", full))))
+        scored = [_refine_one(*h, *args, screen)["s_final"] for h in hyps]
+        best = _refine_one(*hyps[int(np.argmax(scored))], *args, full)
     return RefinedPose(**best, valid=True, seconds=time.perf_counter() - t0, **common)
 
 
-def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, diameter, method, cfg) -> dict:
-    """ICP from one coarse hypothesis and its scores (the RefinedPose fields that depend on it)."""
+def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, tree, diameter, method, cfg,
+                max_iterations) -> dict:
+    """ICP (``max_iterations``) from one coarse hypothesis and its scores (the RefinedPose fields that depend on it)."""
     if normals is not None and getattr(cfg, "icp_visible_only", True):
         normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         src_mask = facing_camera(R0, t0_, p_q, normals)
@@ -217,7 +224,7 @@ def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tg
             est = o3d.pipelines.registration.TransformationEstimationPointToPoint()
         res = o3d.pipelines.registration.registration_icp(
             _pcd(src), tgt_pcd, float(cfg.icp_max_corr_rel * diameter), T0, est,
-            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=int(cfg.icp_max_iterations)),
+            o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=int(max_iterations)),
         )
         T = np.asarray(res.transformation)
         R, t = T[:3, :3].copy(), T[:3, 3].copy()
@@ -227,8 +234,8 @@ def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tg
         fitness, rmse = float(res.fitness), float(res.inlier_rmse)
 
     tau_icp = float(cfg.tau_icp_rel * diameter)
-    if len(dense):
-        d = np.asarray(_pcd(p_q @ R.T + t).compute_point_cloud_distance(tgt_pcd))
+    if tree is not None:
+        d, _ = tree.query(p_q @ R.T + t, distance_upper_bound=tau_icp)
         close = d < tau_icp
     else:
         close = np.zeros(len(p_q), dtype=bool)

@@ -248,3 +248,18 @@ def test_run_cli_ensembles_detections(real_ref, tmp_path, capsys):
                     "--detections", f"bloated={tmp_path / 'nope.json'}")
     assert main(bad) == 2
     assert "nope.json: file not found" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(300)
+def test_detection_task_end_to_end(real_ref, tmp_path, capsys):
+    """BOP24 6D detection: M = 100 masks above tau_mask, no instance counts, AP instead of AR."""
+    cache = copy_cache(real_ref.opts.cache_dir, tmp_path / "cache", ("query_caching",))
+    args = _run_args(real_ref, cache, tmp_path / "out", "--segmentation", "tight", "--task", "detection",
+                     "--no-track", "--metrics", "mssd,mspd")
+    args[args.index("--limit-images") + 1] = "1"
+    assert main(args) == 0
+    assert "AP_MSSD" in capsys.readouterr().out
+    out = tmp_path / "out" / "synth" / "freezev2-detection" / "tight"
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert 0 <= ev["AP"] <= 1 and "AR" not in ev
+    assert poses(out / "freezev2_synth-test.csv")

@@ -234,9 +234,10 @@ def cmd_bench(a) -> int:
 
     if a.dataset == "synth":
         root = a.synth_root
-        if not (root / "synth" / "test_targets_bop19.json").exists():
-            from bopbench.datasets.synth import generate
+        from bopbench.datasets.synth import generate, is_current
 
+        if not is_current(root / "synth", seed=0, preset=a.synth_preset):
+            # absent, incomplete, or written by another generator version / preset: (re)generate
             print(f"generating the synthetic dataset ({a.synth_preset} preset) in {root / 'synth'} ...", flush=True)
             generate(root, seed=0, preset=a.synth_preset)
         ens = _bench_ensembles(a, BENCH_SYNTH_SEGMENTERS)

@@ -73,8 +73,8 @@ class MatchingConfig:
     # top-up: while fewer than ransac_min_valid triplets have passed the pruning, keep sampling batches,
     # up to ransac_max_factor x ransac_iterations triplets in all (ransac_min_valid = 0: the paper's fixed
     # budget). With weak features (XFeat + FPFH on texture-less parts) < 1 % of the triplets survive the pruning.
-    ransac_min_valid: int = 1000
-    ransac_max_factor: int = 10
+    ransac_min_valid: int = 3000
+    ransac_max_factor: int = 30
     tau_inlier_rel: float = 0.03  # x diameter
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)
@@ -90,9 +90,9 @@ class RefinementConfig:
     """ICP refinement and final score."""
 
     icp_max_iterations: int = 30
-    # with matching.n_hypotheses > 1: each hypothesis is screened with this many ICP iterations, and
-    # the best (by S_final) is refined again from its coarse pose with icp_max_iterations
-    icp_screen_iterations: int = 10
+    # with matching.n_hypotheses > 1: each hypothesis is screened with this many ICP iterations (on every
+    # 2nd source point), and the best (by S_final) is refined again from its coarse pose with icp_max_iterations
+    icp_screen_iterations: int = 5
     icp_max_corr_rel: float = 0.05  # ICP correspondence distance, x diameter
     tau_icp_rel: float = 0.03  # S_ICP threshold, x diameter
     alpha: float = 1.0

@@ -235,15 +235,26 @@ def triplet_mask(tri_t: torch.Tensor, tri_q: torch.Tensor, diameter: float, edge
         (B,) bool: every edge ratio ``min(e_T, e_Q) / max(e_T, e_Q) >= edge_ratio_min``, no
         target or query edge longer than the diameter, none shorter than
         ``MIN_EDGE_REL * diameter``, query triangle not collinear.
+
+    Evaluated on squared lengths, edge by edge on the survivors of the previous edge (most
+    random triplets fail on the first), which gives the same mask as testing all at once.
     """
-    et = _edge_lengths(tri_t)
-    eq = _edge_lengths(tri_q)
-    ratio = torch.minimum(et, eq) / torch.maximum(et, eq).clamp_min(1e-12)
-    ok = (ratio >= edge_ratio_min).all(dim=1)
-    ok &= (et <= diameter).all(dim=1) & (eq <= diameter).all(dim=1)
-    ok &= (torch.minimum(et, eq) >= MIN_EDGE_REL * diameter).all(dim=1)
-    area2 = torch.linalg.cross(tri_q[:, 1] - tri_q[:, 0], tri_q[:, 2] - tri_q[:, 0], dim=1).norm(dim=1)
-    ok &= area2 >= 2.0 * MIN_AREA_REL * diameter * diameter
+    r2 = float(edge_ratio_min) ** 2
+    d2, lo2 = float(diameter) ** 2, (MIN_EDGE_REL * float(diameter)) ** 2
+    ok = torch.ones(tri_t.shape[0], dtype=torch.bool, device=tri_t.device)
+    idx = torch.arange(tri_t.shape[0], device=tri_t.device)
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        et = ((tri_t[idx, a] - tri_t[idx, b]) ** 2).sum(1)
+        eq = ((tri_q[idx, a] - tri_q[idx, b]) ** 2).sum(1)
+        mn, mx = torch.minimum(et, eq), torch.maximum(et, eq)
+        keep = (mn >= r2 * mx) & (mx <= d2) & (mn >= lo2)
+        ok[idx[~keep]] = False
+        idx = idx[keep]
+        if len(idx) == 0:
+            return ok
+    q = tri_q[idx]
+    area2 = torch.linalg.cross(q[:, 1] - q[:, 0], q[:, 2] - q[:, 0], dim=1).norm(dim=1)
+    ok[idx[area2 < 2.0 * MIN_AREA_REL * diameter * diameter]] = False
     return ok
 
 

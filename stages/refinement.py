@@ -33,6 +33,8 @@ SCORES = ("feature", "inliers")
 ICP_METHODS = ("point_to_point", "point_to_plane")
 #: fewer ICP source or target points than this: keep the coarse pose (ICP is meaningless).
 MIN_ICP_POINTS = 10
+#: screening ICP runs (matching.n_hypotheses > 1) use every SCREEN_SOURCE_STRIDE-th source point.
+SCREEN_SOURCE_STRIDE = 2
 
 
 @dataclass(frozen=True, eq=False)
@@ -198,20 +200,20 @@ def refined_pose(
         best = _refine_one(*hyps[0], *args, full)
     else:  # screen every hypothesis with a short ICP, then refine the winner fully from its coarse pose
         screen = min(full, max(1, int(getattr(cfg, "icp_screen_iterations", full))))
-        scored = [_refine_one(*h, *args, screen)["s_final"] for h in hyps]
+        scored = [_refine_one(*h, *args, screen, SCREEN_SOURCE_STRIDE)["s_final"] for h in hyps]
         best = _refine_one(*hyps[int(np.argmax(scored))], *args, full)
     return RefinedPose(**best, valid=True, seconds=time.perf_counter() - t0, **common)
 
 
 def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tgt_pcd, tree, diameter, method, cfg,
-                max_iterations) -> dict:
+                max_iterations, source_stride=1) -> dict:
     """ICP (``max_iterations``) from one coarse hypothesis and its scores (the RefinedPose fields that depend on it)."""
     if normals is not None and getattr(cfg, "icp_visible_only", True):
         normals = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
         src_mask = facing_camera(R0, t0_, p_q, normals)
     else:
         src_mask = np.ones(len(p_q), dtype=bool)
-    src = p_q[src_mask]
+    src = p_q[src_mask][::source_stride]
 
     R, t = R0, t0_
     fitness, rmse = 0.0, 0.0

@@ -71,9 +71,12 @@ class TestCoarsePose:
         assert np.linalg.norm(c.t - t) < 0.05 * diam
         assert c.n_inliers > 0.2 * 256
         assert 0.0 < c.score <= 1.0
-        # topped up in batches of 10 000 until >= 1000 triplets passed the pruning (or 10 x 10 000 drawn)
-        assert c.iterations % 10000 == 0 and 10000 <= c.iterations <= 100000
-        assert c.n_valid_hypotheses >= 1000 and (c.iterations == 10000 or c.n_valid_hypotheses < 2000)
+        # topped up in batches of 10 000 until >= ransac_min_valid triplets passed the pruning
+        # (or ransac_max_factor x 10 000 were drawn)
+        cfg = MatchingConfig()
+        assert c.iterations % 10000 == 0 and 10000 <= c.iterations <= cfg.ransac_max_factor * 10000
+        assert c.n_valid_hypotheses >= cfg.ransac_min_valid or c.iterations == cfg.ransac_max_factor * 10000
+        assert c.iterations == 10000 or c.n_valid_hypotheses < 2 * cfg.ransac_min_valid
         fixed = coarse_pose(target, query, MatchingConfig(ransac_min_valid=0), seed=0)  # the paper's fixed budget
         assert fixed.iterations == 10000 and 0 < fixed.n_valid_hypotheses < 10000
 

@@ -73,16 +73,19 @@ class MatchingConfig:
     # top-up: while fewer than ransac_min_valid triplets have passed the pruning, keep sampling batches,
     # up to ransac_max_factor x ransac_iterations triplets in all (ransac_min_valid = 0: the paper's fixed
     # budget). With weak features (XFeat + FPFH on texture-less parts) < 1 % of the triplets survive the pruning.
+    # max_factor 15 (was 30): equal accuracy (tiny 25/23/24 of 26 at seeds 0/1/2 either way; default preset
+    # 0.919 vs 0.912 MSSD < 0.1 d), half the worst-case draws; 10 drops tiny to 23/26
     ransac_min_valid: int = 3000
-    ransac_max_factor: int = 30
+    ransac_max_factor: int = 15
     tau_inlier_rel: float = 0.03  # x diameter
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: str = "feature"  # "feature" (S_feat, Eq. 5) | "inliers" (plain inlier ratio)
     batch_size: int = 10000
-    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 (default 5) = the H best mutually distinct
+    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 (default 3; 5 gave the same accuracy:
+    # tiny 72 vs 72 hits over seeds 0-2, default preset 0.919 both, at 2 more screening ICPs) = the H best mutually distinct
     # hypotheses are each refined and the best S_final kept (helps texture-less objects whose wrong
     # "flipped" poses can out-score the right one on ambiguous correspondences)
-    n_hypotheses: int = 5
+    n_hypotheses: int = 3
 
 
 @dataclass(frozen=True)

@@ -34,6 +34,7 @@ import torch
 from bopbench.core.errors import ConfigError, DataError
 from bopbench.core.transforms import kabsch, kabsch_batched
 from bopbench.stages.config import MatchingConfig
+from bopbench.stages.threads import torch_threads
 
 SCORES = ("feature", "inliers")
 #: triplets whose shortest target or query edge is below this fraction of the diameter are degenerate.
@@ -258,6 +259,35 @@ def triplet_mask(tri_t: torch.Tensor, tri_q: torch.Tensor, diameter: float, edge
     return ok
 
 
+def surviving_triplets(ci: torch.Tensor, cand_t: torch.Tensor, cand_q: torch.Tensor, diameter: float,
+                       edge_ratio_min: float) -> torch.Tensor:
+    """Indices (ascending, int64) of the rows of ``ci`` that :func:`triplet_mask` keeps.
+
+    Args:
+        ci: (B, 3) int64 correspondence ids; cand_t / cand_q: (C, 3) the correspondences' target /
+            query points. Same arithmetic as ``triplet_mask(cand_t[ci], cand_q[ci], ...)`` (so the
+            same survivors), but the vertices are gathered edge by edge, only for the triplets that
+            survived the previous edge (RANSAC's hot loop: most random triplets fail the first edge).
+    """
+    r2 = float(edge_ratio_min) ** 2
+    d2, lo2 = float(diameter) ** 2, (MIN_EDGE_REL * float(diameter)) ** 2
+    idx = torch.arange(ci.shape[0], device=ci.device)
+    cols = [ci[:, 0], ci[:, 1], ci[:, 2]]
+    for a, b in ((0, 1), (1, 2), (2, 0)):
+        ia, ib = cols[a], cols[b]
+        et = ((cand_t.index_select(0, ia) - cand_t.index_select(0, ib)) ** 2).sum(1)
+        eq = ((cand_q.index_select(0, ia) - cand_q.index_select(0, ib)) ** 2).sum(1)
+        mn, mx = torch.minimum(et, eq), torch.maximum(et, eq)
+        sel = ((mn >= r2 * mx) & (mx <= d2) & (mn >= lo2)).nonzero().squeeze(1)
+        idx = idx.index_select(0, sel)
+        if len(idx) == 0:
+            return idx
+        cols = [c.index_select(0, sel) for c in cols]
+    q0, q1, q2 = (cand_q.index_select(0, c) for c in cols)
+    area2 = torch.linalg.cross(q1 - q0, q2 - q0, dim=1).norm(dim=1)
+    return idx[area2 >= 2.0 * MIN_AREA_REL * diameter * diameter]
+
+
 def _corr_design(p_t: torch.Tensor, p_q: torch.Tensor) -> torch.Tensor:
     """(17, C) per-correspondence terms of ``||R q + t - p||^2`` (see :func:`_hyp_design`)."""
     outer = (p_t[:, :, None] * p_q[:, None, :]).reshape(-1, 9)  # p_a q_b, row-major (a, b)
@@ -378,7 +408,7 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         return _invalid(f"too few points: {n_t} target, {n_q} query (need >= 3 each)",
                         n_t, n_q, cfg, diameter, seed, t0, p_t)
 
-    with torch.inference_mode():
+    with torch.inference_mode(), torch_threads(1):
         ft = torch.from_numpy(np.ascontiguousarray(f_t))
         fq = torch.from_numpy(np.ascontiguousarray(f_q))
         idx, cos = correspondences(ft, fq, cfg.k)
@@ -408,6 +438,7 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
         extra = max(0, int(getattr(cfg, "ransac_max_factor", 1)) - 1) * remaining
         bs = max(1, int(cfg.batch_size))
         n_drawn = 0
+        kept: list[torch.Tensor] = []  # surviving correspondence triplets, per batch
         while remaining > 0 or (n_valid < min_valid and extra > 0):
             if remaining <= 0:  # top-up batch
                 remaining = min(bs, extra)
@@ -418,23 +449,27 @@ def coarse_pose(target: object, query: object, cfg: MatchingConfig, seed: int) -
             tj = _distinct_triplets(n_t, b, gen)  # (b, 3) target point ids
             rk = torch.randint(0, k, (b, 3), generator=gen)
             ci = tj * k + rk  # correspondence ids
-            tri_t, tri_q = cand_t[ci], cand_q[ci]  # (b, 3, 3)
-            ok = triplet_mask(tri_t, tri_q, diameter, cfg.edge_ratio_min)
-            if not bool(ok.any()):
+            ok = surviving_triplets(ci, cand_t, cand_q, diameter, cfg.edge_ratio_min)  # = triplet_mask(...)
+            if len(ok) == 0:
                 continue
-            ci, tri_t, tri_q = ci[ok], tri_t[ok], tri_q[ok]
-            R, t = kabsch_batched(tri_q, tri_t)
+            kept.append(ci[ok])
+            n_valid += len(ok)
+        # Kabsch and scoring once over all survivors (the sampling does not depend on the scores): the
+        # same per-hypothesis results as batch by batch, without the per-batch overheads.
+        if kept:
+            sizes = [len(c) for c in kept]
+            ci_all = torch.cat(kept)
+            R, t = kabsch_batched(cand_q[ci_all], cand_t[ci_all])  # (V, 3, 3) query -> target triangles
             ts = time.perf_counter()
             scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score)
-            t_score += time.perf_counter() - ts
-            n_valid += len(ci)
-            j = int(torch.argmax(scores))
-            if float(scores[j]) > best_score:
-                best_score, best_tri = float(scores[j]), ci[j].numpy().copy()
-            if n_hyp > 1:  # the best POOL_PER_BATCH of this batch, for the distinct-hypotheses selection
-                top = torch.topk(scores, min(len(scores), POOL_PER_BATCH)).indices
-                pool.append((scores[top].numpy().astype(np.float64), R[top].double().numpy(),
-                             t[top].double().numpy(), ci[top].numpy()))
+            t_score = time.perf_counter() - ts
+            j = int(torch.argmax(scores))  # the first maximum = the first sampled among ties
+            best_score, best_tri = float(scores[j]), ci_all[j].numpy().copy()
+            if n_hyp > 1:  # the best POOL_PER_BATCH of each batch, for the distinct-hypotheses selection
+                for sl, sc in zip(torch.split(torch.arange(len(ci_all)), sizes), torch.split(scores, sizes)):
+                    top = sl[torch.topk(sc, min(len(sc), POOL_PER_BATCH)).indices]
+                    pool.append((scores[top].numpy().astype(np.float64), R[top].double().numpy(),
+                                 t[top].double().numpy(), ci_all[top].numpy()))
 
     if best_tri is None:
         return _invalid(f"no valid triplet among {n_drawn} sampled (edge ratio >= {cfg.edge_ratio_min}, "

@@ -237,8 +237,13 @@ def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tg
 
     tau_icp = float(cfg.tau_icp_rel * diameter)
     if tree is not None:
-        d, _ = tree.query(p_q @ R.T + t, distance_upper_bound=tau_icp)
-        close = d < tau_icp
+        x = p_q @ R.T + t
+        # only points inside the dense cloud's bounding box grown by tau_icp can be within tau_icp of it
+        near = np.all((x >= tree.mins - tau_icp) & (x <= tree.maxes + tau_icp), axis=1)
+        close = np.zeros(len(p_q), dtype=bool)
+        if near.any():
+            d, _ = tree.query(x[near], distance_upper_bound=tau_icp)
+            close[near] = d < tau_icp
     else:
         close = np.zeros(len(p_q), dtype=bool)
     s_icp = float(close.sum() / max(len(p_q), 1))

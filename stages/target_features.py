@@ -34,6 +34,7 @@ from .backends.base import GeometricBackend, VisualBackend
 from .backends.pointcloud import estimate_normals, subsample_indices, voxel_support
 from .config import TargetConfig
 from .fusion import fused_features
+from .threads import torch_threads
 
 
 class EmptyTargetError(DataError):
@@ -240,8 +241,9 @@ def target_features(
     t1 = time.perf_counter()
     img = rgb * m[..., None] if cfg.mask_background else rgb
     crop = crop_square(img, box, cfg.crop_size)
-    fmap = rotation_averaged_features(visual, crop[None], cfg.vis_rotations)
-    (f_vis,) = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [image_to_crop(uv, box, cfg.crop_size)])
+    with torch_threads(1):  # one small batch per candidate: robust on a shared CPU (see stages.threads)
+        fmap = rotation_averaged_features(visual, crop[None], cfg.vis_rotations)
+        (f_vis,) = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [image_to_crop(uv, box, cfg.crop_size)])
     t2 = time.perf_counter()
 
     # geometric: neighbourhoods in the voxelised dense cloud

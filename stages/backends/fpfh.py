@@ -1,8 +1,10 @@
 """Geometric backend ``fpfh``: Open3D's Fast Point Feature Histograms (33-D, rotation invariant).
 
-FPFH is computed by Open3D for every point of the support cloud (neighbourhood = all support
-points within the radius, no cap); a query point gets the descriptor of its nearest support
-point (exact when it is one of them). The support cloud is expected to have a uniform
+FPFH is computed by Open3D on the support cloud (neighbourhood = all support points within the
+radius, no cap); a query point gets the descriptor of its nearest support point (exact when it
+is one of them). Only those nearest support points' descriptors are computed (Open3D's
+``indices`` argument: the SPFH of their neighbourhoods only), which gives the same values as
+computing all of them. The support cloud is expected to have a uniform
 density (the stages voxelise it at the same voxel size for the query model and the target),
 so that query and target histograms are comparable. FPFH needs oriented normals (outward for
 a model, towards the camera for a depth cloud); with ``normals=None`` they are estimated with
@@ -45,7 +47,11 @@ class FPFHBackend(GeometricBackend):
         if normals is None:
             normals = estimate_normals(pts, radius_mm / 3.0, towards=np.zeros(3))
         pc = _o3d_cloud(pts, normals)
-        feat = o3d.pipelines.registration.compute_fpfh_feature(pc, o3d.geometry.KDTreeSearchParamRadius(float(radius_mm)))
-        data = np.asarray(feat.data, dtype=np.float32).T  # (N, 33)
         _, j = cKDTree(pts).query(q)
-        return np.ascontiguousarray(data[j])
+        # only at the support points that are nearest to a query point (Open3D then computes the SPFH of
+        # their neighbourhoods only): the same values as computing every support point's FPFH, faster
+        used, inv = np.unique(j, return_inverse=True)
+        feat = o3d.pipelines.registration.compute_fpfh_feature(
+            pc, o3d.geometry.KDTreeSearchParamRadius(float(radius_mm)), used.tolist())
+        data = np.asarray(feat.data, dtype=np.float32).T  # (len(used), 33)
+        return np.ascontiguousarray(data[inv.reshape(-1)])

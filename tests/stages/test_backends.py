@@ -128,3 +128,20 @@ def test_fpfh_shape_and_rotation_invariance():
     np.testing.assert_allclose(a, b, atol=1e-2)
     with pytest.raises(BackendError, match="radius_mm"):
         geo.describe(p, n, p[:2], 0.0)
+
+
+def test_fpfh_at_query_points_equals_fpfh_of_the_whole_cloud():
+    """describe() computes FPFH only at the support points nearest to the query points; the values are
+    exactly those of Open3D's FPFH over the whole support cloud, read at those points."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    from bopbench.stages.backends.pointcloud import _o3d_cloud, estimate_normals
+
+    p = _cloud(600)
+    n = estimate_normals(p, 15.0, towards=np.array([0.0, 0.0, 500.0]))
+    q = p[::7] + np.random.default_rng(3).normal(scale=2.0, size=p[::7].shape)  # off the support points
+    full = np.asarray(o3d.pipelines.registration.compute_fpfh_feature(
+        _o3d_cloud(p, n), o3d.geometry.KDTreeSearchParamRadius(40.0)).data, dtype=np.float32).T
+    _, j = cKDTree(p).query(q)
+    np.testing.assert_array_equal(get_geometric("fpfh").describe(p, n, q, 40.0), full[j])

@@ -17,6 +17,7 @@ from bopbench.stages.matching import (
     coarse_pose,
     pose_scores,
     score_hypotheses,
+    surviving_triplets,
     triplet_mask,
 )
 
@@ -147,6 +148,20 @@ class TestPieces:
         line = torch.tensor([[[0.0, 0, 0], [50, 0, 0], [25, 0, 0]]])
         assert same.item() and not stretched.item() and not too_big.item()
         assert not triplet_mask(line, line, diameter=100.0, edge_ratio_min=0.9).item()
+
+    def test_surviving_triplets_equal_triplet_mask(self):
+        """RANSAC's edge-by-edge pruning keeps exactly the triplets that triplet_mask keeps."""
+        rng = np.random.default_rng(4)
+        cand_t = torch.from_numpy(rng.uniform(-60, 60, (300, 3)).astype(np.float32))
+        # query points: a rotated, noisy copy for half of the correspondences, random for the rest
+        R = torch.from_numpy(random_rotation(rng).astype(np.float32))
+        cand_q = cand_t @ R.T + torch.from_numpy(rng.normal(scale=3.0, size=(300, 3)).astype(np.float32))
+        cand_q[150:] = torch.from_numpy(rng.uniform(-60, 60, (150, 3)).astype(np.float32))
+        ci = torch.from_numpy(rng.integers(0, 300, (20000, 3)))
+        ref = triplet_mask(cand_t[ci], cand_q[ci], diameter=150.0, edge_ratio_min=0.9)
+        got = surviving_triplets(ci, cand_t, cand_q, diameter=150.0, edge_ratio_min=0.9)
+        assert 50 < len(got) < 20000 and torch.equal(got, ref.nonzero().squeeze(1))
+        assert len(surviving_triplets(ci[:5] * 0, cand_t, cand_q, 150.0, 0.9)) == 0  # degenerate: all one point
 
     def test_gemm_scores_match_naive_reference(self):
         """The batched GEMM score equals a float64 per-pose loop (Eq. 5, best inlier per target point)."""

@@ -112,15 +112,19 @@ def _revolve(profile, n_seg: int, step: float, label: int = 0, hex_weight=None,
         rr = np.repeat(r, n_seg, axis=1)
     verts = np.stack([rr * np.cos(theta)[None, :], rr * np.sin(theta)[None, :],
                       np.repeat(z, n_seg, axis=1)], axis=-1).reshape(-1, 3)
-    P = len(prof)
-    i, k = np.meshgrid(np.arange(P - 1), np.arange(n_seg), indexing="ij")
+    return _Part(verts, _ring_grid_faces(len(prof), n_seg), label)
+
+
+def _ring_grid_faces(n_rings: int, n_seg: int) -> np.ndarray:
+    """Triangles (F, 3) joining ``n_rings`` consecutive closed rings of ``n_seg`` vertices each
+    (vertex ``i * n_seg + k`` = ring i, segment k): two triangles per quad, rings left open at the ends."""
+    i, k = np.meshgrid(np.arange(n_rings - 1), np.arange(n_seg), indexing="ij")
     k1 = (k + 1) % n_seg
     a = (i * n_seg + k).ravel()
     b = (i * n_seg + k1).ravel()
     c = ((i + 1) * n_seg + k1).ravel()
     d = ((i + 1) * n_seg + k).ravel()
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return _Part(verts, faces, label)
+    return np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
 
 
 def _tube(path: np.ndarray, radius: float, n_seg: int, label: int = 0) -> _Part:
@@ -134,15 +138,7 @@ def _tube(path: np.ndarray, radius: float, n_seg: int, label: int = 0) -> _Part:
     phi = 2.0 * np.pi * np.arange(n_seg) / n_seg
     ring = (np.cos(phi)[None, :, None] * nrm[:, None, :] + np.sin(phi)[None, :, None] * plane_n[None, None, :])
     verts = (path[:, None, :] + radius * ring).reshape(-1, 3)
-    P = len(path)
-    i, k = np.meshgrid(np.arange(P - 1), np.arange(n_seg), indexing="ij")
-    k1 = (k + 1) % n_seg
-    a = (i * n_seg + k).ravel()
-    b = (i * n_seg + k1).ravel()
-    c = ((i + 1) * n_seg + k1).ravel()
-    d = ((i + 1) * n_seg + k).ravel()
-    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    return _Part(verts, faces, label)
+    return _Part(verts, _ring_grid_faces(len(path), n_seg), label)
 
 
 def _n_angular(radius: float, step: float, multiple: int = 12) -> int:

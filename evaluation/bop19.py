@@ -25,7 +25,7 @@ from bopbench.core.errors import DataError
 from .image_errors import ImageErrors, ImageJob
 from .inputs import check_obj_ids, estimate_table, rows_by_key, top_by_score
 from .matching import greedy_match, gt_visit_order, valid_gts_bop19
-from .runner import EvalTask, compute_errors
+from .runner import errors_of_jobs
 from .settings import EvalSettings, check_metrics
 from .timing import mean_time_per_image
 
@@ -118,13 +118,7 @@ def evaluate_bop19(dataset, estimates, metrics=("vsd", "mssd", "mspd"), workers:
         wanted = {(int(s), int(i)) for s, i in images}
         targets = [t for t in targets if (t.scene_id, t.im_id) in wanted]
     jobs, targets_org, counts = bop19_jobs(tab, targets)
-    obj_ids = sorted({int(o) for j in jobs for o in j.est_obj})
-    task = EvalTask(str(dataset.root), dataset.name, dataset.split, tuple(obj_ids), metrics, settings)
-    todo = [k for k, j in enumerate(jobs) if len(j.est_obj)]
-    done = compute_errors(dataset, [jobs[k] for k in todo], task, workers, progress, f"BOP19 {dataset.name}")
-    results: list[ImageErrors | None] = [None] * len(jobs)
-    for k, r in zip(todo, done):
-        results[k] = r
+    results = errors_of_jobs(dataset, jobs, metrics, settings, workers, progress, f"BOP19 {dataset.name}")
     diameters = {o: float(dataset.objects[o].diameter) for o in dataset.obj_ids}
     scores = _score(dataset, jobs, results, targets_org, metrics, settings, diameters)
     scores.update(counts)

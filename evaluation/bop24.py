@@ -28,10 +28,10 @@ import numpy as np
 
 from bopbench.core.errors import ConfigError, DataError
 
-from .image_errors import ImageErrors, ImageJob
+from .image_errors import ImageJob
 from .inputs import check_obj_ids, estimate_table, rows_by_key
 from .matching import average_precision, greedy_match, gt_visit_order, precision_recall
-from .runner import EvalTask, compute_errors
+from .runner import errors_of_jobs
 from .settings import EvalSettings, check_metrics
 from .timing import mean_time_per_image
 
@@ -137,13 +137,7 @@ def evaluate_bop24(dataset, estimates, metrics=DETECTION_METRICS, workers: int =
         wanted = {(int(s), int(i)) for s, i in images}
         imgs = [k for k in imgs if k in wanted]
     jobs, counts = bop24_jobs(dataset, tab, kept, imgs)
-    obj_ids = sorted({int(o) for j in jobs for o in j.est_obj})
-    task = EvalTask(str(dataset.root), dataset.name, dataset.split, tuple(obj_ids), metrics, settings)
-    todo = [k for k, j in enumerate(jobs) if len(j.est_obj)]
-    done = compute_errors(dataset, [jobs[k] for k in todo], task, workers, progress, f"BOP24 {dataset.name}")
-    results: list[ImageErrors | None] = [None] * len(jobs)
-    for k, r in zip(todo, done):
-        results[k] = r
+    results = errors_of_jobs(dataset, jobs, metrics, settings, workers, progress, f"BOP24 {dataset.name}")
     scores = _score(dataset, jobs, results, metrics, settings)
     if dropped_vsd:
         scores["note"] = ((scores.get("note", "") + "; ") if scores.get("note") else "") + \

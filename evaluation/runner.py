@@ -111,3 +111,19 @@ def compute_errors(dataset, jobs: list[ImageJob], task: EvalTask, workers: int =
     finally:
         bar.close()
     return out  # type: ignore[return-value]
+
+
+def errors_of_jobs(dataset, jobs: list[ImageJob], metrics: tuple, settings: EvalSettings, workers: int = 1,
+                   progress: bool = True, desc: str = "evaluating") -> list[ImageErrors | None]:
+    """:func:`compute_errors` of the jobs that have estimates; ``None`` for the others, in job order.
+
+    Only the objects some job estimates get their models built (in every worker).
+    """
+    obj_ids = sorted({int(o) for j in jobs for o in j.est_obj})
+    task = EvalTask(str(dataset.root), dataset.name, dataset.split, tuple(obj_ids), tuple(metrics), settings)
+    todo = [k for k, j in enumerate(jobs) if len(j.est_obj)]
+    done = compute_errors(dataset, [jobs[k] for k in todo], task, workers, progress, desc)
+    results: list[ImageErrors | None] = [None] * len(jobs)
+    for k, r in zip(todo, done):
+        results[k] = r
+    return results

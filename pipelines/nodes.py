@@ -446,18 +446,22 @@ def target_features_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
     return _run(ctx, spec.key, "target_features", unit, deps, body)
 
 
+def _candidate_target_query(ctx: NodeContext, spec: NodeSpec):
+    """The candidate of a per-candidate node, its cached target features and its object's query."""
+    c = load_candidates(ctx, spec.ref("candidates")).candidates[int(spec.arg)]
+    tf = ctx.stages.target_from_arrays(ctx.cache.arrays(spec.ref("target_features")))
+    return c, tf, load_query(ctx, spec.query_keys()[str(c.obj_id)])
+
+
 def matching_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
     """Coarse pose (feature matching + RANSAC) of one candidate."""
-    scene_id, im_id = spec.unit
-    unit = [int(scene_id), int(im_id)]
+    unit = [int(u) for u in spec.unit]
     skipped = _skipped_upstream(spec.key, "matching", unit, deps)
     if skipped is not None:
         return skipped
 
     def body():
-        c = load_candidates(ctx, spec.ref("candidates")).candidates[int(spec.arg)]
-        tf = ctx.stages.target_from_arrays(ctx.cache.arrays(spec.ref("target_features")))
-        q = load_query(ctx, spec.query_keys()[str(c.obj_id)])
+        _, tf, q = _candidate_target_query(ctx, spec)
         seed = candidate_seed(ctx.cfg.seed, spec.ref("candidate"))
         return ctx.stages.coarse_pose(tf, q, ctx.cfg, seed).to_arrays(), {"seed": seed}
     return _run(ctx, spec.key, "matching", unit, deps, body)
@@ -465,17 +469,14 @@ def matching_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
 
 def refinement_node(ctx: NodeContext, spec: NodeSpec, *deps: dict) -> dict:
     """ICP refinement and final score of one candidate."""
-    scene_id, im_id = spec.unit
-    unit = [int(scene_id), int(im_id)]
+    unit = [int(u) for u in spec.unit]
     skipped = _skipped_upstream(spec.key, "refinement", unit, deps)
     if skipped is not None:
         return skipped
 
     def body():
-        c = load_candidates(ctx, spec.ref("candidates")).candidates[int(spec.arg)]
-        tf = ctx.stages.target_from_arrays(ctx.cache.arrays(spec.ref("target_features")))
+        c, tf, q = _candidate_target_query(ctx, spec)
         coarse = ctx.stages.coarse_from_arrays(ctx.cache.arrays(spec.ref("matching")))
-        q = load_query(ctx, spec.query_keys()[str(c.obj_id)])
         return ctx.stages.refined_pose(coarse, tf, q, ctx.cfg, c).to_arrays(), {}
     return _run(ctx, spec.key, "refinement", unit, deps, body)
 

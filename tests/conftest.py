@@ -5,3 +5,19 @@ os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 os.environ.setdefault("EGL_PLATFORM", "surfaceless")
 os.environ.setdefault("MPLBACKEND", "Agg")
 os.environ.setdefault("MLFLOW_SERVER_ENABLE_JOB_EXECUTION", "false")
+
+import pytest  # noqa: E402  (after the environment above, which must precede any rendering import)
+
+
+@pytest.fixture(scope="session")
+def tiny_synth_root(tmp_path_factory):
+    """BOP_ROOT holding ``synth/`` (tiny preset, seed 0), generated once for the whole session.
+
+    Shared by every test folder: treat it as read-only; a test that changes files copies
+    ``synth/`` first.
+    """
+    from bopbench.datasets.synth import generate
+
+    root = tmp_path_factory.mktemp("tiny_synth")
+    generate(root, seed=0, preset="tiny")
+    return root

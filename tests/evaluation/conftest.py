@@ -7,13 +7,9 @@ import pytest
 
 
 @pytest.fixture(scope="session")
-def tiny_root(tmp_path_factory) -> Path:
-    """BOP_ROOT holding ``synth/`` (tiny preset, seed 0)."""
-    from bopbench.datasets.synth import generate
-
-    root = tmp_path_factory.mktemp("eval_tiny")
-    generate(root, seed=0, preset="tiny")
-    return root
+def tiny_root(tiny_synth_root) -> Path:
+    """BOP_ROOT holding ``synth/`` (tiny preset, seed 0; the session-wide copy, read-only)."""
+    return tiny_synth_root
 
 
 @pytest.fixture(scope="session")

@@ -32,13 +32,9 @@ def toy_opts(mini_root, tmp_path):
 
 
 @pytest.fixture(scope="session")
-def synth_root(tmp_path_factory) -> Path:
-    """The tiny synthetic BOP dataset (real data for the real stages), generated once."""
-    from bopbench.datasets.synth import generate
-
-    root = tmp_path_factory.mktemp("synth")
-    generate(root, seed=0, preset="tiny")
-    return root
+def synth_root(tiny_synth_root) -> Path:
+    """The tiny synthetic BOP dataset (real data for the real stages; session-wide, read-only)."""
+    return tiny_synth_root
 
 
 

@@ -14,19 +14,17 @@ SHIFT_MM = np.array([30.0, 0.0, 0.0])
 
 
 @pytest.fixture(scope="module")
-def scene(tmp_path_factory):
+def scene(tmp_path_factory, tiny_synth_root):
     """A tiny synth dataset, a results CSV (GT poses, the first one shifted by 30 mm) logged to MLflow."""
     from mlflow.entities import Metric, Param
     from mlflow.tracking import MlflowClient
 
     from bopbench.datasets.bop import BopDataset
     from bopbench.datasets.results import results_filename, write_results_csv
-    from bopbench.datasets.synth import generate
     from bopbench.datasets.types import Estimate
 
     root = tmp_path_factory.mktemp("overlay_scene")
-    bop_root = root / "bop"
-    generate(bop_root, seed=0, preset="tiny")
+    bop_root = tiny_synth_root
     ds = BopDataset.open(bop_root, "synth")
     estimates = []
     for scene_id in ds.scene_ids:

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 import stages_helpers as h
-from bopbench.datasets import synth
 from bopbench.datasets.bop import BopDataset
 from bopbench.datasets.detections import read_detections
 from bopbench.evaluation.pose_error import mssd
@@ -17,10 +16,8 @@ from bopbench.stages.segmentation_ingestion import candidate_masks
 
 
 @pytest.mark.slow
-def test_tiny_synth_oracle_masks_default_backends(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    synth.generate(root, seed=0, preset="tiny")
-    ds = BopDataset.open(root, "synth")
+def test_tiny_synth_oracle_masks_default_backends(tiny_synth_root):
+    ds = BopDataset.open(tiny_synth_root, "synth")
     cfg = MethodConfig()
     vis, geo = h.backends()
     cands = candidate_masks({"oracle": read_detections(ds.default_detections("oracle"))}, ds.targets_bop19(),

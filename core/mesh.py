@@ -125,3 +125,46 @@ def save_ply(path: str | Path, mesh: Mesh) -> None:
         fh.write(("\n".join(header) + "\n").encode("ascii"))
         fh.write(vert.tobytes())
         fh.write(face.tobytes())
+
+
+def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
+    """The 12 unit vertices (0, ±1, ±phi) and cyclic permutations, and its 20 faces wound
+    counter-clockwise seen from outside."""
+    from scipy.spatial import ConvexHull
+
+    from . import exactmath as em
+
+    phi = (1.0 + np.sqrt(5.0)) / 2.0
+    base = [(-1.0, phi), (1.0, phi), (-1.0, -phi), (1.0, -phi)]
+    v = np.array([(0.0, a, b) for a, b in base] + [(a, b, 0.0) for a, b in base] + [(b, 0.0, a) for a, b in base])
+    faces = ConvexHull(v).simplices.astype(np.int64)
+    # wind every face outwards: its normal points away from the centre
+    n = np.cross(v[faces[:, 1]] - v[faces[:, 0]], v[faces[:, 2]] - v[faces[:, 0]])
+    inward = em.dot(n, v[faces].sum(1)) < 0
+    faces[inward] = faces[inward][:, ::-1]
+    faces = faces[np.lexsort(faces.T[::-1])]
+    return em.normalize(v), faces
+
+
+def icosphere(subdivisions: int) -> tuple[np.ndarray, np.ndarray]:
+    """A unit sphere: the icosahedron with every triangle split in four ``subdivisions`` times,
+    the new vertices pushed onto the sphere.
+
+    Returns:
+        ((V, 3) float64 unit vertices, V = 10 * 4**subdivisions + 2; (F, 3) int64 faces wound
+        counter-clockwise seen from outside). Computed with :mod:`.exactmath`: the same bits on
+        every CPU.
+    """
+    from . import exactmath as em
+
+    v, f = _icosahedron()
+    for _ in range(int(subdivisions)):
+        edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
+        uniq, inv = np.unique(edges, axis=0, return_inverse=True)
+        mid = em.normalize((v[uniq[:, 0]] + v[uniq[:, 1]]) / 2.0)
+        m = inv.reshape(3, -1) + len(v)  # midpoints of edges ab, bc, ca of every face
+        ab, bc, ca = m
+        a, b, c = f.T
+        f = np.concatenate([np.stack(t, axis=1) for t in ((a, ab, ca), (b, bc, ab), (c, ca, bc), (ab, bc, ca))])
+        v = np.concatenate([v, mid])
+    return v, f

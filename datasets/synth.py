@@ -39,7 +39,7 @@ from bopbench.datasets.writer import (write_camera_json, write_depth_png, write_
                                       write_rgb, write_scene_camera, write_scene_gt, write_scene_gt_info,
                                       write_targets)
 
-GENERATOR_VERSION = "4"
+GENERATOR_VERSION = "5"
 DATASET_NAME = "synth"
 SPLIT = "test"
 # mm per raw depth unit in the depth PNGs (0.1 mm: up to 6.5 m fits 16 bits)

@@ -18,7 +18,8 @@ import numpy as np
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import cdist
 
-from bopbench.core.mesh import Mesh
+from bopbench.core import exactmath as em
+from bopbench.core.mesh import Mesh, icosphere
 from bopbench.datasets.types import ObjectInfo
 
 # Tessellation step (mm, about the vertex spacing) of the models/ meshes and the models_eval/ meshes.
@@ -54,7 +55,7 @@ def _n_steps(length: float, step: float) -> int:
 def _patch(origin, u, v, step: float, label: int = 0) -> _Part:
     """A planar grid ``origin + s u + r v`` (s, r in [0, 1]); outward normal along ``u x v``."""
     origin, u, v = (np.asarray(x, dtype=np.float64) for x in (origin, u, v))
-    nu, nv = _n_steps(np.linalg.norm(u), step), _n_steps(np.linalg.norm(v), step)
+    nu, nv = _n_steps(float(em.norm(u)), step), _n_steps(float(em.norm(v)), step)
     s, r = np.meshgrid(np.linspace(0.0, 1.0, nu), np.linspace(0.0, 1.0, nv), indexing="ij")
     verts = origin + s.reshape(-1, 1) * u + r.reshape(-1, 1) * v
     return _Part(verts, _grid_faces(nu, nv), label)
@@ -81,7 +82,7 @@ def _polyline(points, step: float) -> np.ndarray:
     pts = np.asarray(points, dtype=np.float64)
     out = [pts[:1]]
     for a, b in zip(pts[:-1], pts[1:]):
-        n = _n_steps(np.linalg.norm(b - a), step)
+        n = _n_steps(float(em.norm(b - a)), step)
         s = np.linspace(0.0, 1.0, n)[1:, None]
         out.append(a + s * (b - a))
     return np.concatenate(out)
@@ -106,11 +107,12 @@ def _revolve(profile, n_seg: int, step: float, label: int = 0, hex_weight=None,
         local = np.mod(theta, sector) - sector / 2
         # corners (local = -sector/2) keep radius r, flat centres get r cos(sector / 2), and the
         # points between lie on the straight flat
-        scale = np.cos(sector / 2) / np.cos(local)
+        scale = em.cos(sector / 2) / em.cos(local)
         rr = r * (1.0 + w.reshape(-1, 1) * (scale[None, :] - 1.0))
     else:
         rr = np.repeat(r, n_seg, axis=1)
-    verts = np.stack([rr * np.cos(theta)[None, :], rr * np.sin(theta)[None, :],
+    sin_t, cos_t = em.sincos(theta)
+    verts = np.stack([rr * cos_t[None, :], rr * sin_t[None, :],
                       np.repeat(z, n_seg, axis=1)], axis=-1).reshape(-1, 3)
     return _Part(verts, _ring_grid_faces(len(prof), n_seg), label)
 
@@ -131,12 +133,13 @@ def _tube(path: np.ndarray, radius: float, n_seg: int, label: int = 0) -> _Part:
     """A tube of circular section (radius mm) swept along a 3D path (P, 3) lying in a plane."""
     path = np.asarray(path, dtype=np.float64)
     tang = np.gradient(path, axis=0)
-    tang /= np.linalg.norm(tang, axis=1, keepdims=True)
+    tang = em.normalize(tang)
     plane_n = np.cross(path[1] - path[0], path[-1] - path[0])
-    plane_n /= np.linalg.norm(plane_n)
+    plane_n = em.normalize(plane_n)
     nrm = np.cross(plane_n, tang)
     phi = 2.0 * np.pi * np.arange(n_seg) / n_seg
-    ring = (np.cos(phi)[None, :, None] * nrm[:, None, :] + np.sin(phi)[None, :, None] * plane_n[None, None, :])
+    sin_p, cos_p = em.sincos(phi)
+    ring = (cos_p[None, :, None] * nrm[:, None, :] + sin_p[None, :, None] * plane_n[None, None, :])
     verts = (path[:, None, :] + radius * ring).reshape(-1, 3)
     return _Part(verts, _ring_grid_faces(len(path), n_seg), label)
 
@@ -193,13 +196,13 @@ def rich_texture(pts: np.ndarray, seed: int) -> np.ndarray:
     idx = np.minimum((_hash01(cells, seed) * len(palette)).astype(int), len(palette) - 1)
     rgb = palette[idx]
     d = rng.normal(size=3)
-    d /= np.linalg.norm(d)
-    stripes = 0.5 + 0.5 * np.sin(pts @ d * (2 * np.pi / rng.uniform(3.0, 5.0)))
+    d = em.normalize(d)
+    stripes = 0.5 + 0.5 * em.sin(em.matmul(pts, d) * (2 * np.pi / rng.uniform(3.0, 5.0)))
     noise = 0.55 * _value_noise(pts, 3.0, seed + 1) + 0.45 * _value_noise(pts, 11.0, seed + 2)
     rgb = rgb * (0.55 + 0.3 * stripes[:, None] + 0.35 * noise[:, None])
     d2 = rng.normal(size=3)
-    d2 /= np.linalg.norm(d2)
-    lines = np.abs(np.sin(pts @ d2 * (2 * np.pi / 17.0))) < 0.12
+    d2 = em.normalize(d2)
+    lines = np.abs(em.sin(em.matmul(pts, d2) * (2 * np.pi / 17.0))) < 0.12
     rgb[lines] *= 0.2
     return np.clip(rgb, 0, 255).astype(np.uint8)
 
@@ -217,10 +220,7 @@ def _uniform(color) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
 # ---------------------------------------------------------------------------------------------
 
 def _rot(axis, angle_rad: float) -> np.ndarray:
-    axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.linalg.norm(axis)
-    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
-    return np.eye(3) + np.sin(angle_rad) * K + (1 - np.cos(angle_rad)) * (K @ K)
+    return em.axis_angle(axis, angle_rad)
 
 
 def _T(R: np.ndarray) -> np.ndarray:
@@ -237,7 +237,7 @@ def box_symmetries() -> tuple:
 def prism_symmetries(n: int) -> tuple:
     """The 2n - 1 non-identity rotations of a regular n-gon prism, symmetric about z = 0."""
     syms = [_T(_rot((0, 0, 1), 2 * np.pi * k / n)) for k in range(1, n)]
-    syms += [_T(_rot((np.cos(np.pi * k / n), np.sin(np.pi * k / n), 0), np.pi)) for k in range(n)]
+    syms += [_T(_rot((float(em.cos(np.pi * k / n)), float(em.sin(np.pi * k / n)), 0), np.pi)) for k in range(n)]
     return tuple(syms)
 
 
@@ -315,7 +315,7 @@ def _striped_can_colors(pts: np.ndarray, labels: np.ndarray) -> np.ndarray:
     palette = np.array([[200, 30, 40], [240, 230, 220], [30, 60, 160], [240, 200, 40]], dtype=np.float64)
     band = np.floor(np.abs(pts[:, 2]) / 9.0).astype(int) % len(palette)
     rgb = palette[band]
-    r = np.linalg.norm(pts[:, :2], axis=1)
+    r = em.norm(pts[:, :2])
     cap = labels == 1
     rgb[cap] = np.where((np.floor(r[cap] / 7.0).astype(int) % 2 == 0)[:, None],
                         [[180, 180, 185]], [[90, 90, 95]])
@@ -330,7 +330,7 @@ def _label_can_colors(pts: np.ndarray, labels: np.ndarray) -> np.ndarray:
     # a printed label over 300 degrees of the side; plain metal elsewhere (appearance breaks
     # the geometric symmetry, so no symmetry is listed, as for YCB-V's cans)
     rgb = np.full((len(pts), 3), 170, dtype=np.uint8)
-    ang = np.degrees(np.arctan2(pts[:, 1], pts[:, 0])) % 360
+    ang = np.degrees(em.atan2(pts[:, 1], pts[:, 0])) % 360
     lab = (labels == 0) & (ang < 300) & (np.abs(pts[:, 2]) < 40)
     rgb[lab] = rich_texture(pts[lab], seed=404)
     return rgb
@@ -373,25 +373,24 @@ def _comb(step: float) -> list:
 def _mug(step: float) -> list:
     parts = _can_parts(40.0, 96.0, step)
     s = np.linspace(-np.pi / 2 * 0.85, np.pi / 2 * 0.85, max(16, int(np.pi * 30 / step)))
-    path = np.stack([38.0 + 28.0 * np.cos(s), np.zeros_like(s), 30.0 * np.sin(s)], axis=1)
+    sin_s, cos_s = em.sincos(s)
+    path = np.stack([38.0 + 28.0 * cos_s, np.zeros_like(s), 30.0 * sin_s], axis=1)
     parts.append(_tube(path, 6.0, _n_angular(6.0, step, 8), label=2))
     return parts
 
 
 def _blob(step: float) -> list:
-    import trimesh
-
     sub = 5 if step <= 2.5 else 4
-    sph = trimesh.creation.icosphere(subdivisions=sub, radius=1.0)
-    v = np.asarray(sph.vertices, dtype=np.float64)
+    v, faces = icosphere(sub)
     # low-order radial bumps (fixed), then an anisotropic scale: a potato 90 x 70 x 60 mm-ish
     rng = np.random.default_rng(77)
     dirs = rng.normal(size=(5, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    dirs = em.normalize(dirs)
     amp = rng.uniform(0.08, 0.18, size=5)
-    r = 1.0 + (amp[None, :] * np.maximum(v @ dirs.T, 0) ** 3).sum(1)
+    bump = np.maximum(em.matmul(v, dirs.T), 0)
+    r = 1.0 + (amp[None, :] * (bump * bump * bump)).sum(1)
     v = v * r[:, None] * np.array([45.0, 36.0, 30.0])
-    return [_Part(v, np.asarray(sph.faces, dtype=np.int64))]
+    return [_Part(v, faces)]
 
 
 def _textured(seed: int):
@@ -442,7 +441,7 @@ def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     n = np.zeros_like(v)
     for k in range(3):
         np.add.at(n, f[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    norm = em.norm(n, keepdims=True)
     return n / np.maximum(norm, 1e-12)
 
 
@@ -456,7 +455,7 @@ def build_mesh(obj: SynthObject, step: float = MODEL_STEP_MM) -> Mesh:
         f = p.faces
         v = p.vertices
         a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
-        area2 = np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        area2 = em.norm(np.cross(b - a, c - a))
         f = f[area2 > 1e-9]
         verts.append(v)
         faces.append(f + off)

@@ -19,6 +19,7 @@ import numpy as np
 
 from scipy.spatial import ConvexHull
 
+from bopbench.core import exactmath as em
 from bopbench.core.mesh import Mesh
 from bopbench.datasets.synth_models import SynthObject, _grid_faces, _value_noise
 from bopbench.datasets.types import GTInfo, GTInstance
@@ -59,6 +60,10 @@ LAYOUT_CELL_MM = 2.0
 LAYOUT_GAP_MM = 4.0
 LAYOUT_CANDIDATES, LAYOUT_ROUNDS = 48, 12
 LIFT_MM = 0.2  # objects float this much above the table, so the two never z-fight
+# Decimal places of the poses written (scene_gt.json's R and t, scene_camera.json's R_w2c and t_w2c):
+# 1e-9 for rotations, 1e-6 mm for translations; the images are rendered from the same rounded poses
+POSE_R_DECIMALS = 9
+POSE_T_DECIMALS = 6
 # Table mesh: fine cells near the centre, growing geometrically out to TABLE_HALF_MM.
 TABLE_FINE_HALF_MM, TABLE_FINE_STEP_MM, TABLE_GROWTH, TABLE_HALF_MM = 400.0, 4.0, 1.1, 2600.0
 N_TABLE_VARIANTS = 4
@@ -132,8 +137,12 @@ class RenderedView:
 
 
 def _rot_z(a: float) -> np.ndarray:
-    c, s = np.cos(a), np.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return em.rot_z(a)
+
+
+def rounded_pose(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A pose at the precision the dataset states (:data:`POSE_R_DECIMALS`, :data:`POSE_T_DECIMALS`)."""
+    return em.quantize(R, POSE_R_DECIMALS), em.quantize(t, POSE_T_DECIMALS)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -159,8 +168,8 @@ def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int,
         v = np.asarray(meshes[obj.obj_id].vertices, dtype=np.float64)
         w = np.asarray(obj.rest_weights, dtype=np.float64)
         R_rest = obj.rest_rotations[int(rng.choice(len(w), p=w / w.sum()))]
-        R = _rot_z(rng.uniform(0, 2 * np.pi)) @ R_rest
-        vw = v @ R.T
+        R = em.matmul(_rot_z(rng.uniform(0, 2 * np.pi)), R_rest)
+        vw = em.matmul(v, R.T)
         hull3 = vw[ConvexHull(vw).vertices]
         hull = cv2.convexHull(np.round(vw[:, :2] / LAYOUT_CELL_MM).astype(np.int32))
         g = int(np.ceil(LAYOUT_GAP_MM / LAYOUT_CELL_MM))
@@ -170,7 +179,7 @@ def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int,
         for attempt in range(LAYOUT_ROUNDS):
             # a round of candidates; keep the free one nearest the centre (tight clutter)
             cands = rng.normal(0.0, spread if placements else 5.0, size=(LAYOUT_CANDIDATES, 2))
-            for c in cands[np.argsort(np.linalg.norm(cands, axis=1))]:
+            for c in cands[np.argsort(em.norm(cands))]:
                 foot = np.zeros_like(occ)
                 off = np.round((c + half) / LAYOUT_CELL_MM).astype(np.int32)
                 cv2.fillConvexPoly(foot, hull + off, 1)
@@ -192,14 +201,12 @@ def layout_scene(rng: np.random.Generator, obj_ids: list[int], meshes: dict[int,
 def look_at(eye: np.ndarray, target: np.ndarray, roll_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
     """World -> camera (R_w2c (3,3), t_w2c (3,) mm) of an OpenCV camera at ``eye`` looking at
     ``target`` (world z up, image y pointing down the world's vertical), rolled by ``roll_rad``."""
-    f = target - eye
-    f = f / np.linalg.norm(f)
-    right = np.cross(f, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right)
+    f = em.normalize(target - eye)
+    right = em.normalize(np.cross(f, [0.0, 0.0, 1.0]))
     down = np.cross(f, right)
     R_c2w = np.stack([right, down, f], axis=1)
-    R_w2c = _rot_z(roll_rad) @ R_c2w.T  # roll about the optical axis
-    return R_w2c, -R_w2c @ eye
+    R_w2c = em.matmul(_rot_z(roll_rad), R_c2w.T)  # roll about the optical axis
+    return rounded_pose(R_w2c, -em.matmul(R_w2c, eye))
 
 
 def project_world(pts_world: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray,
@@ -208,7 +215,7 @@ def project_world(pts_world: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray,
     intrinsics K (3, 3) px (default: the synthetic 640 x 480 camera's)."""
     if K is None:
         K = intrinsics()
-    pc = pts_world @ R_w2c.T + t_w2c
+    pc = em.matmul(pts_world, R_w2c.T) + t_w2c
     uv = pc[:, :2] / pc[:, 2:3]
     return uv * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
 
@@ -216,7 +223,7 @@ def project_world(pts_world: np.ndarray, R_w2c: np.ndarray, t_w2c: np.ndarray,
 def _sees_all(placements: list[Placement], R_w2c: np.ndarray, t_w2c: np.ndarray, cam: SynthCamera) -> bool:
     """True if every instance lies in front of the camera and projects VIEW_MARGIN_PX inside the image."""
     pts = np.concatenate([p.hull_world for p in placements])
-    if np.any(pts @ R_w2c[2] + t_w2c[2] <= DEPTH_RANGE_MM[0]):
+    if np.any(em.matmul(pts, R_w2c[2]) + t_w2c[2] <= DEPTH_RANGE_MM[0]):
         return False
     uv = project_world(pts, R_w2c, t_w2c, cam.K)
     m = VIEW_MARGIN_PX
@@ -240,7 +247,8 @@ def sample_views(rng: np.random.Generator, n: int, placements: list[Placement],
             az = az0 + 2 * np.pi * k / n + rng.uniform(-0.4, 0.4)
             el = np.radians(rng.uniform(*ELEVATION_DEG))
             d = rng.uniform(*DISTANCE_MM)
-            ray = np.array([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)])
+            (sin_el, sin_az), (cos_el, cos_az) = em.sincos([el, az])
+            ray = np.array([cos_el * cos_az, cos_el * sin_az, sin_el])
             target = centre + np.array([rng.uniform(-30, 30), rng.uniform(-30, 30), 0.0])
             roll = np.radians(rng.uniform(-ROLL_DEG, ROLL_DEG))
             R, t = look_at(centre + d * ray, target, roll)
@@ -254,7 +262,7 @@ def sample_views(rng: np.random.Generator, n: int, placements: list[Placement],
         else:
             raise RuntimeError("sample_views: no camera distance shows every object whole")
         light = np.array([rng.uniform(-0.6, 0.6), rng.uniform(-0.2, 0.9), 1.0])  # from above-ish
-        views.append(View(R, t, light / np.linalg.norm(light), float(rng.uniform(0.6, 1.4)),
+        views.append(View(R, t, em.normalize(light), float(rng.uniform(0.6, 1.4)),
                           float(rng.uniform(0.06, 0.15)), rng.uniform(0.9, 1.1, size=3)))
     return views
 
@@ -326,7 +334,7 @@ def noisy_depth(depth_mm: np.ndarray, rgb: np.ndarray, rng: np.random.Generator)
     edge[1:, :] |= dz_y
     edge[:-1, :] |= dz_y
     u = rng.random(z.shape)
-    luma = rgb.astype(np.float64) @ np.array([0.299, 0.587, 0.114])
+    luma = em.dot(rgb.astype(np.float64), np.array([0.299, 0.587, 0.114]))
     holes = (shadow & (u < SHADOW_DROP)) | (edge & (u < 0.5)) | ((luma < DARK_LUMA) & (u < DARK_DROP))
     speckle = rng.random(z.shape) < SPECKLE_FRACTION
     speckle = cv2.dilate(speckle.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
@@ -427,8 +435,7 @@ def render_view(renderer, placements: list[Placement], view: View, K: np.ndarray
     gts = []
     objects = []
     for i, p in enumerate(placements):
-        R = view.R_w2c @ p.R_m2w
-        t = view.R_w2c @ p.t_m2w + view.t_w2c
+        R, t = rounded_pose(em.matmul(view.R_w2c, p.R_m2w), em.matmul(view.R_w2c, p.t_m2w) + view.t_w2c)
         gts.append(GTInstance(obj_id=p.obj_id, R=R, t=t, inst_idx=i))
         objects.append((object_key(p.obj_id), R, t))
     light = dict(light_intensity=view.light_intensity, ambient=view.ambient, light_dir_cam=view.light_dir_cam)

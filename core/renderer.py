@@ -313,3 +313,14 @@ def get_renderer(width: int, height: int, msaa: bool = True) -> Renderer:
     if key not in cache:
         cache[key] = Renderer(key[0], key[1], msaa=key[2])
     return cache[key]
+
+
+def gl_driver() -> str:
+    """The OpenGL implementation that renders here, ``"<GL_RENDERER> | <GL_VERSION>"`` (e.g.
+    ``"llvmpipe (LLVM 15.0.6, 256 bits) | 4.5 (Core Profile) Mesa 22.3.6"``): rendered images are
+    bit-identical only between machines with the same implementation."""
+    from OpenGL import GL
+
+    r = get_renderer(8, 8)
+    r._renderer._platform.make_current()
+    return f"{GL.glGetString(GL.GL_RENDERER).decode()} | {GL.glGetString(GL.GL_VERSION).decode()}"

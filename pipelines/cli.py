@@ -648,18 +648,22 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         if args.command in ("run", "bench", "track"):  # a killed run's MLflow runs end KILLED, not RUNNING
-            from bopbench.pipelines.tracking import sigterm_interrupts
-
-            with sigterm_interrupts():
-                return COMMANDS[args.command](args)
+            return _stoppable(args)
         return COMMANDS[args.command](args)
     except BopbenchError as exc:
         print(f"bopbench {args.command}: error: {exc}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"bopbench {args.command}: interrupted; computed nodes are cached, rerun to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as exc:
+        why = f" ({exc})" if str(exc) else ""
+        print(f"bopbench {args.command}: interrupted{why}; computed nodes are cached, rerun to resume", file=sys.stderr)
+        return getattr(exc, "exit_status", 130)
 
+
+def _stoppable(args) -> int:
+    """A command whose work SIGINT / SIGTERM stop at its next safe point (130 / 143)."""
+    from bopbench.pipelines import interrupts
+
+    return interrupts.run_stoppable(lambda: COMMANDS[args.command](args), f"bopbench {args.command}")
 
 if __name__ == "__main__":
     sys.exit(main())

@@ -31,7 +31,7 @@ import numpy as np
 
 from bopbench.core.digest import json_safe
 from bopbench.core.errors import ConfigError, DataError
-from bopbench.pipelines import dag
+from bopbench.pipelines import dag, interrupts
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
 from bopbench.pipelines.nodes import NodeContext, StageSet
@@ -517,6 +517,7 @@ class _Tally:
 
 def _collect(ran: _Ran, ens: tuple[str, ...], keys: dict, evaluate: bool = True) -> EnsembleResult:
     """One ensemble's results: its CSV, config and failures files, metrics and evaluation."""
+    interrupts.check()  # safe points: before the ensemble's files, before its evaluation
     cfg = ran.opts.cfg
     label = ensemble_label(ens)
     # localization and detection results of one config do not overwrite each other
@@ -533,6 +534,7 @@ def _collect(ran: _Ran, ens: tuple[str, ...], keys: dict, evaluate: bool = True)
     res = EnsembleResult(ens, label, out, csv_path, len(ran.images), len(tally.estimates), tally.failed,
                          tally.skipped, None, metrics, tally.times, image_keys=dict(keys))
     if evaluate:
+        interrupts.check()
         _evaluate_into(res, ran, tally.estimates, timing)
     return res
 

@@ -4,15 +4,25 @@ A graph is a plain Dask task dict ``{cache_key: (node_fn, ctx, key, ..., dep_key
 dependency keys among the arguments are replaced by their node's metadata by Dask. Every
 key of the graph is requested, so the executor gets every node's small metadata back and
 shows one progress bar per stage (tqdm, on stderr).
+
+The calling thread waits in short steps and checks for a stop request between them and after
+every node (:func:`bopbench.pipelines.interrupts.check`): Ctrl-C or ``kill`` stops the run within a
+fraction of a second of the next check, and the nodes already running finish their cache writes.
 """
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
+import threading
 from collections import defaultdict
 
 from bopbench.core.errors import ConfigError
+from bopbench.pipelines import interrupts
 from bopbench.pipelines.cache import stage_of
+
+# seconds between two checks for a stop request while the scheduler works
+POLL_S = 0.2
 
 
 class _Bars:
@@ -26,6 +36,7 @@ class _Bars:
         self.bars: dict = {}
 
     def update(self, key: str) -> None:
+        interrupts.check()
         stage = stage_of(key)
         self.done[stage] += 1
         if self.on_node is not None:
@@ -135,25 +146,70 @@ class Executor:
             bars.close()
 
     def _run_threaded(self, graph: dict, keys: list[str], bars: _Bars) -> dict[str, dict]:
+        """Dask's threaded scheduler in a helper thread; this thread reports each finished node and
+        checks for a stop request every :data:`POLL_S` seconds. On a stop the scheduler submits no
+        more nodes (its next callback raises) and the running ones finish."""
+        import queue
+
         import dask.threaded
         from dask.callbacks import Callback
 
-        def posttask(key, result, dsk, state, worker_id):
-            bars.update(key)
+        finished: queue.Queue = queue.Queue()
+        box: dict = {}
+        stop = threading.Event()
 
-        with Callback(posttask=posttask):
-            results = dask.threaded.get(graph, keys, num_workers=self.threads)
-        return dict(zip(keys, results))
+        def posttask(key, result, dsk, state, worker_id):
+            if stop.is_set():
+                raise interrupts.RunInterrupted(interrupts.requested() or signal.SIGINT)
+            finished.put(key)
+
+        def schedule():
+            try:
+                with Callback(posttask=posttask):
+                    box["results"] = dask.threaded.get(graph, keys, num_workers=self.threads)
+            except BaseException as exc:  # handed to the calling thread
+                box["error"] = exc
+            finally:
+                finished.put(None)
+
+        worker = threading.Thread(target=schedule, name="bopbench-scheduler", daemon=True)
+        worker.start()
+        try:
+            while True:
+                try:
+                    key = finished.get(timeout=POLL_S)
+                except queue.Empty:
+                    interrupts.check()
+                    continue
+                if key is None:
+                    break
+                bars.update(key)
+        except BaseException:
+            stop.set()
+            raise
+        if "error" in box:
+            raise box["error"]
+        return dict(zip(keys, box["results"]))
 
     def _run_distributed(self, graph: dict, keys: list[str], bars: _Bars) -> dict[str, dict]:
-        from distributed import as_completed
+        from distributed import wait
 
         futures = self._client.get(graph, keys, sync=False)
         out: dict[str, dict] = {}
+        pending = set(futures)
         try:
-            for fut in as_completed(futures):
-                out[fut.key] = fut.result()
-                bars.update(fut.key)
+            while pending:
+                try:
+                    done, pending = wait(pending, timeout=POLL_S, return_when="FIRST_COMPLETED")
+                except TimeoutError:  # nothing finished within POLL_S
+                    done = set()
+                interrupts.check()
+                for fut in done:
+                    out[fut.key] = fut.result()
+                    bars.update(fut.key)
+        except BaseException:
+            self._client.cancel(list(pending))
+            raise
         finally:
             for f in futures:
                 f.release()

@@ -38,6 +38,7 @@ import time
 from pathlib import Path
 
 from bopbench.core.store import store_lock
+from bopbench.pipelines import interrupts
 from bopbench.pipelines.config import config_flat
 
 ROLE_TAG = "bopbench.role"
@@ -271,6 +272,8 @@ class Tracker:
     def finish_child(self, key: str, metrics: dict[str, float], artifacts: list[tuple[Path, str]],
                      tags: dict[str, str] | None = None) -> str | None:
         """Log a child's metrics, tags and artifacts (``(file, artifact folder)``), end it FINISHED."""
+        interrupts.check()  # a safe point: before the child's metrics and files
+
         def go():
             cid = self.children[key]
             self._log(cid, metrics=metrics, tags=tags)
@@ -330,6 +333,9 @@ class Tracker:
             return
         self._stop_progress()  # the last progress points first
         self.closed = True
+        signum = interrupts.requested()
+        if status == "FINISHED" and signum is not None:  # the signal came after the driver's last safe point
+            status, reason = "KILLED", f"{interrupts.RunInterrupted(signum)} before the runs were closed"
         with self._lock:
             for rid in [*self.children.values(), self.parent_run_id]:
                 try:
@@ -345,26 +351,6 @@ class Tracker:
 
     def __exit__(self, exc_type, exc, tb) -> None:
         self.close(*end_status(exc))
-
-
-@contextlib.contextmanager
-def sigterm_interrupts():
-    """Within the block, SIGTERM (``kill``, a cancelled CI job) interrupts the main thread as Ctrl-C
-    does, so the tracked runs end KILLED with the reason instead of staying RUNNING; the previous
-    handler is restored after. Outside the main thread: no change."""
-    import signal
-
-    def interrupt(signum, frame):
-        raise KeyboardInterrupt(f"signal {signal.Signals(signum).name}")
-
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def end_status(exc: BaseException | None) -> tuple[str, str | None]:

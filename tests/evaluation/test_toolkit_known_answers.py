@@ -1,11 +1,11 @@
 """Known answers of the official BOP toolkit, checked in CI (where the toolkit cannot be installed).
 
-``toolkit_answers.json`` holds what thodan/bop_toolkit's eval_bop19_pose.py / eval_bop24_pose.py
-wrote (their ``scores_bop19.json`` / ``scores_bop24.json``, the toolkit's commit beside them) for
-fixed inputs: tiny synthetic datasets by seed and layout (``synth``; ``--like itodd`` and
-``tless``) and results CSVs made from their GT by ``evaluation.perturb`` (see ``toolkit_answers.py``, which also re-records them). Here the same
-inputs are made afresh, their bytes checked against the recorded digests, and ``bopbench eval
---eval-path`` must write the same scores files: the same keys, the same values, the same text.
+``toolkit_answers/`` holds the files thodan/bop_toolkit's eval_bop19_pose.py / eval_bop24_pose.py
+wrote (their ``scores_bop19.json`` / ``scores_bop24.json``, byte for byte, the toolkit's commit in
+``answers.json``) for fixed inputs: tiny synthetic datasets by seed and layout (``synth``;
+``--like itodd``, ``tless`` and ``hopev2``), re-made here (the generator writes the same bytes on
+every CPU: their digests are checked), and the results CSVs the toolkit scored, stored beside the
+answers. ``bopbench eval --eval-path`` must write the same scores files: the same bytes.
 """
 from __future__ import annotations
 
@@ -13,11 +13,8 @@ import hashlib
 import json
 
 import pytest
-from toolkit_answers import ANSWERS, PRESET, dataset_digests, dataset_key, make_dataset, make_estimates
+from toolkit_answers import ANSWERS, ANSWERS_DIR, PRESET, RESULTS_DIR, dataset_digests, dataset_key, make_dataset
 
-from bopbench.datasets.bop import BopDataset
-from bopbench.datasets.results import write_results_csv
-from bopbench.evaluation.scores_file import toolkit_json
 from bopbench.pipelines.cli import main
 
 DOC = json.loads(ANSWERS.read_text())
@@ -75,10 +72,11 @@ def test_fresh_dataset_is_the_recorded_one(roots, seed, like):
 def test_eval_path_scores_equal_the_toolkit(case, roots, tmp_path, capsys):
     like = case.get("layout")
     root = roots[(case["dataset_seed"], like)]
-    ds = BopDataset.open(root, like or "synth")
-    csv = write_results_csv(tmp_path / "results" / case["csv_name"], make_estimates(ds, case["estimates"]))
-    assert hashlib.sha256(csv.read_bytes()).hexdigest() == case["csv_sha256"], \
-        "the results CSV made from the recipe differs from the one the toolkit scored"
+    stored = RESULTS_DIR / case["csv_name"]
+    assert hashlib.sha256(stored.read_bytes()).hexdigest() == case["csv_sha256"], f"{stored}: changed since recorded"
+    csv = tmp_path / "results" / case["csv_name"]
+    csv.parent.mkdir()
+    csv.write_bytes(stored.read_bytes())
     ev = tmp_path / "eval"
     assert main(["eval", "--dataset-root", str(root), "--results", str(csv), "--task", case["task"],
                  "--eval-path", str(ev), "--json"]) == 0
@@ -86,9 +84,11 @@ def test_eval_path_scores_equal_the_toolkit(case, roots, tmp_path, capsys):
     name = "scores_bop19.json" if case["task"] == "localization" else "scores_bop24.json"
     scores_file = ev / csv.name.split(".")[0] / name
     assert res["scores_file"] == str(scores_file)
-    ours, ref = json.loads(scores_file.read_text()), case["toolkit_scores"]
+    ref_file = ANSWERS_DIR / case["toolkit_file"]
+    assert hashlib.sha256(ref_file.read_bytes()).hexdigest() == case["toolkit_file_sha256"]
+    ours, ref = json.loads(scores_file.read_text()), json.loads(ref_file.read_text())
     assert sorted(ours) == sorted(ref)
     for k, v in ref.items():
         assert ours[k] == pytest.approx(v, abs=TOL), k
-    assert scores_file.read_text() == toolkit_json(ref)  # the toolkit's file, byte for byte
+    assert scores_file.read_bytes() == ref_file.read_bytes()  # the toolkit's file, byte for byte
     assert 0.0 < min(v for k, v in ref.items() if "time" not in k) <= 1.0

@@ -1,23 +1,28 @@
-"""Known answers of the official BOP toolkit: the inputs (re-made on the spot) and the recorder.
+"""Known answers of the official BOP toolkit: the inputs and the recorder.
 
 The toolkit cannot be installed in CI (it is not on the package registry), so its outputs for
-fixed inputs are recorded once where it is set up (see README, "Evaluation") into
-``toolkit_answers.json`` beside this file, with the toolkit's commit; the known-answer tests
-(``test_toolkit_known_answers.py``) re-make the same inputs in CI and check that ``bopbench
-eval --eval-path`` writes the same scores files.
+fixed inputs are recorded once where it is set up (see README, "Evaluation") into the folder
+``toolkit_answers/`` beside this file: ``answers.json`` (the toolkit's commit, the cases, the
+digests of the datasets), ``results/`` (the results CSVs the toolkit scored, stored as they were)
+and ``toolkit/<case>/<task>/`` (the scores files the toolkit wrote, byte for byte). The known-answer
+tests (``test_toolkit_known_answers.py``) re-make the datasets in CI, check their digests, and check
+that ``bopbench eval --eval-path`` writes the same files, byte for byte.
 
 An input is a tiny synthetic dataset (by seed, preset and layout: the embedded ``synth`` one, or
-``synth --like itodd`` / ``tless`` with its GT, so ITODD's 1280 x 960 images and VSD delta of
-5 mm and T-LESS's 720 x 540 ``test_primesense`` are exercised; deterministic, its files' digests
-are recorded) and a results CSV made from its GT by :mod:`bopbench.evaluation.perturb` (by seed and
-options; the CSV's digest is recorded). Re-record (after a toolkit update or a generator
-version change) with::
+``synth --like itodd`` / ``tless`` / ``hopev2`` with its GT, so ITODD's 1280 x 960 images and VSD
+delta of 5 mm, T-LESS's 720 x 540 ``test_primesense`` and HOPEv2's 1920 x 1080 MSPD scaling are
+exercised; the generator's output is the same bytes on every CPU, and its files' digests are
+recorded) and a results CSV made from its GT by :mod:`bopbench.evaluation.perturb` when the case
+was recorded (stored: the CSV's bytes never depend on the machine the tests run on). Re-record
+(after a toolkit update or a generator version change) with::
 
     BOP_TOOLKIT_DIR=... BOP_TOOLKIT_PYTHON=... .venv/bin/python tests/evaluation/toolkit_answers.py [WORK] [--all]
 
-(without ``--all`` only the cases missing from the JSON are run). For the ``--like`` layouts the
-toolkit's ``dataset_params.py`` must also give a bopbench synthetic dataset (``dataset_info.md``
-starting ``# bopbench synthetic dataset``) its own obj_ids (models_eval) and scene ids (split folder).
+(without ``--all`` only the cases missing from the record are run). The toolkit's
+``dataset_params.py`` must know the dataset ``synth`` and, for the ``--like`` layouts, give a
+bopbench synthetic dataset (``dataset_info.md`` starting ``# bopbench synthetic dataset``) its own
+obj_ids (models_eval) and scene ids (split folder); "synth": 15 goes into the ``vsd_deltas`` of
+``scripts/eval_bop19_pose.py`` and ``eval_calc_errors.py``.
 """
 from __future__ import annotations
 
@@ -30,7 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-ANSWERS = Path(__file__).with_name("toolkit_answers.json")
+ANSWERS_DIR = Path(__file__).with_name("toolkit_answers")
+ANSWERS = ANSWERS_DIR / "answers.json"
+RESULTS_DIR = ANSWERS_DIR / "results"
+TOOLKIT_DIR = ANSWERS_DIR / "toolkit"
 
 # (case id, dataset seed, layout (None: synth), estimates recipe, tasks). Recipes: "gt" (GT poses, score 1, time 0.5),
 # "gt_round3" (GT with R rounded to 3 decimals: not exactly orthonormal), "perturbed" (kwargs of
@@ -46,6 +54,9 @@ CASES = [
     ("itodd-s0-pert3", 0, "itodd", {"kind": "perturbed", "seed": 3, "p_wrong_obj": 0.15, "p_extra": 0.3},
      ("localization", "detection")),
     ("tless-s0-pert4", 0, "tless", {"kind": "perturbed", "seed": 4, "p_swap": 0.3}, ("localization",)),
+    # 1920 x 1080: MSPD scaled by 640 / 1920; the toolkit evaluates HOPEv2 by BOP24 detection only
+    ("hopev2-s0-pert6", 0, "hopev2", {"kind": "perturbed", "seed": 6, "p_wrong_obj": 0.1, "score_levels": 5,
+                                      "p_extra": 0.4}, ("detection",)),
 ]
 PRESET = "tiny"
 
@@ -88,6 +99,16 @@ def make_estimates(ds, recipe: dict):
     return est
 
 
+def scores_name(task: str) -> str:
+    """The toolkit's scores file of a task."""
+    return "scores_bop19.json" if task == "localization" else "scores_bop24.json"
+
+
+def toolkit_file(case_id: str, task: str) -> Path:
+    """Where the toolkit's scores file of a case and task is stored."""
+    return TOOLKIT_DIR / case_id / task / scores_name(task)
+
+
 def csv_name(case_id: str, dataset: str) -> str:
     """``<method>_<dataset>-test.csv`` with the case id as the method (no '_')."""
     return f"{case_id}_{dataset}-test.csv"
@@ -121,7 +142,8 @@ def make_inputs(root: Path, seed: int, like: str | None, recipe: dict, case_id: 
 
 
 def record(work: Path, redo_all: bool = False) -> dict:
-    """Run the toolkit on the cases (all, or those missing from :data:`ANSWERS`); the document."""
+    """Run the toolkit on the cases (all, or those missing from :data:`ANSWERS`), store the CSVs
+    and the toolkit's scores files; returns the document of ``answers.json``."""
     from bopbench.datasets.synth import GENERATOR_VERSION
     from bopbench.evaluation.toolkit_ref import find_toolkit, run_toolkit
 
@@ -136,13 +158,15 @@ def record(work: Path, redo_all: bool = False) -> dict:
                        "scripts": ["scripts/eval_bop19_pose.py", "scripts/eval_bop24_pose.py"],
                        "local_changes": "bop_toolkit_lib/dataset_params.py taught the dataset 'synth' (obj_ids "
                                         "from models_eval/models_info.json, scene ids from test/, im_size from "
-                                        "camera.json); \"synth\": 15 in the vsd_deltas of eval_bop19_pose.py and "
+                                        "camera.json) and, for bopbench's --like datasets, their obj_ids and scene "
+                                        "ids; \"synth\": 15 in the vsd_deltas of eval_bop19_pose.py and "
                                         "eval_calc_errors.py; renderer vispy (EGL, surfaceless)"},
            "generator_version": GENERATOR_VERSION, "preset": PRESET, "dataset_sha256": {}, "cases": []}
     old = json.loads(ANSWERS.read_text()) if ANSWERS.is_file() and not redo_all else None
     if old is not None and (old["toolkit"]["commit"], old["generator_version"]) != (commit, GENERATOR_VERSION):
         old = None  # another toolkit or generator: record everything again
     done = {c["id"]: {"layout": None, **c} for c in old["cases"]} if old else {}
+    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
     for case_id, seed, like, recipe, tasks in CASES:
         root = work / f"seed{seed}"
         csv, digests = make_inputs(root, seed, like, recipe, case_id, work / "results")
@@ -150,17 +174,24 @@ def record(work: Path, redo_all: bool = False) -> dict:
         if old is not None and key in old["dataset_sha256"] and old["dataset_sha256"][key] != digests:
             raise SystemExit(f"dataset {key}: differs from the recorded one; re-record everything (--all)")
         doc["dataset_sha256"][key] = digests
+        stored = RESULTS_DIR / csv.name
         for task in tasks:
             if f"{case_id}/{task}" in done:
                 doc["cases"].append(done[f"{case_id}/{task}"])
                 continue
-            ref = run_toolkit(tk, root, csv, task=task)
+            stored.write_bytes(csv.read_bytes())
+            eval_dir = work / "eval" / case_id / task
+            ref = run_toolkit(tk, root, csv, task=task, eval_dir=eval_dir)
+            out = toolkit_file(case_id, task)
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_bytes((eval_dir / csv.stem / scores_name(task)).read_bytes())
             scores = {k: v for k, v in ref.items() if k not in ("seconds", "command")}
             print(f"{case_id} {task}: {scores} ({ref['seconds']:.0f} s)", flush=True)
             doc["cases"].append({
                 "id": f"{case_id}/{task}", "dataset_seed": seed, "layout": like, "estimates": recipe, "task": task,
                 "csv_name": csv.name, "csv_sha256": hashlib.sha256(csv.read_bytes()).hexdigest(),
-                "toolkit_scores": scores})
+                "toolkit_file": str(out.relative_to(ANSWERS_DIR)),
+                "toolkit_file_sha256": hashlib.sha256(out.read_bytes()).hexdigest()})
     return doc
 
 
@@ -172,5 +203,6 @@ if __name__ == "__main__":
     args = [a for a in sys.argv[1:] if a != "--all"]
     work = Path(args[0]) if args else Path(tempfile.mkdtemp(prefix="toolkit_answers_"))
     doc = record(work, redo_all="--all" in sys.argv[1:])
+    ANSWERS.parent.mkdir(parents=True, exist_ok=True)
     ANSWERS.write_text(json.dumps(doc, indent=1, sort_keys=True) + "\n")
     print(f"wrote {ANSWERS}")

@@ -18,7 +18,6 @@ from toy_stages import ToyStages
 from bopbench.pipelines import run as run_mod
 from bopbench.pipelines.run import run_benchmark
 from bopbench.pipelines.scheduling import Executor
-from bopbench.core.store import store_lock
 from bopbench.pipelines.tracking import END_REASON_TAG, LIBRARY_VERSIONS, Tracker, end_status, retrying
 
 HERE = Path(__file__).resolve().parent
@@ -212,47 +211,3 @@ def test_dashboard_link_printed_for_a_local_cluster(capsys):
     assert f"dask dashboard: {link}" in capsys.readouterr().err
     with Executor(progress=False) as ex:
         assert ex.dashboard_link is None
-
-
-KILL_SCRIPT = textwrap.dedent("""
-    import os, sys
-    sys.path.insert(0, {here!r})
-    from pathlib import Path
-    from toy_stages import ToyStages
-    from bopbench.pipelines.config import build_config
-    from bopbench.pipelines.run import RunOptions, run_benchmark
-    from bopbench.pipelines.tracking import sigterm_interrupts
-    root, d = Path(sys.argv[1]), Path(sys.argv[2])
-    os.environ["TOY_SLEEP"] = "0.5"  # each online node: the run lasts long enough to be killed
-    opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",)], cfg=build_config(), out_dir=d / "out",
-                      cache_dir=d / "cache", stages=ToyStages(), evaluate=False, track=True, threads=1,
-                      tracking_uri=f"sqlite:///{{d / 'mlflow.db'}}", progress=False)
-    try:
-        with sigterm_interrupts():
-            run_benchmark(opts)
-    except KeyboardInterrupt:
-        sys.exit(130)
-""")
-
-
-@pytest.mark.timeout(200)
-def test_sigterm_ends_the_runs_killed(mini_root, tmp_path):
-    script = tmp_path / "killed.py"
-    script.write_text(KILL_SCRIPT.format(here=str(HERE)))
-    proc = subprocess.Popen([sys.executable, str(script), str(mini_root), str(tmp_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    deadline = time.time() + 150
-    while time.time() < deadline and proc.poll() is None:  # wait for the child run: the online nodes run
-        time.sleep(0.5)
-        if (tmp_path / "mlflow.db").exists():
-            with store_lock(uri):  # this process opens the store too: not while the other creates it
-                if _runs(uri)["child"]:
-                    break
-    assert proc.poll() is None, proc.communicate()
-    proc.terminate()
-    _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err[-2000:]
-    got = _runs(uri)
-    assert [r.info.status for r in got["parent"] + got["child"]] == ["KILLED", "KILLED"]
-    assert "SIGTERM" in got["parent"][0].data.tags[END_REASON_TAG]

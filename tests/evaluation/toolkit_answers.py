@@ -62,14 +62,15 @@ PRESET = "tiny"
 
 
 def dataset_files(ds_path: Path) -> list[Path]:
-    """The files of a synthetic dataset that the evaluation reads (what its digest covers): the
-    evaluation models, the root's JSON files (camera, targets), per scene its JSON files and
-    depth images."""
+    """The files of a synthetic dataset that the pose evaluation reads (what its digest covers): the
+    evaluation models, the root's JSON files (camera, targets), per scene its GT, GT info and
+    camera files and depth images."""
     files = [p for p in ds_path.glob("models_eval/*") if p.is_file()]
     files += [p for p in ds_path.glob("*.json") if p.is_file()]
     for split in sorted(p for p in ds_path.iterdir() if p.is_dir() and p.name.startswith("test")):
         for scene in sorted(p for p in split.iterdir() if p.is_dir()):
-            files += sorted(scene.glob("*.json")) + sorted((scene / "depth").iterdir())
+            files += [scene / f"{n}.json" for n in ("scene_camera", "scene_gt", "scene_gt_info")]
+            files += sorted((scene / "depth").iterdir())
     return sorted(files)
 
 

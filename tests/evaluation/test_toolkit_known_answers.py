@@ -6,15 +6,30 @@ wrote (their ``scores_bop19.json`` / ``scores_bop24.json``, byte for byte, the t
 ``--like itodd``, ``tless`` and ``hopev2``), re-made here (the generator writes the same bytes on
 every CPU: their digests are checked), and the results CSVs the toolkit scored, stored beside the
 answers. ``bopbench eval --eval-path`` must write the same scores files: the same bytes.
+
+For the localization cases the toolkit's per-estimate error files (``eval_calc_errors.py``'s
+``errors_<scene>.json``: VSD at every tau, MSSD, MSPD) are stored too, and bopbench's errors are
+compared with them estimate by estimate: a wrong symmetry, visibility mask or estimate selection
+shows up as a named estimate, not only as a moved average.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 
+import numpy as np
 import pytest
-from toolkit_answers import ANSWERS, ANSWERS_DIR, PRESET, RESULTS_DIR, dataset_digests, dataset_key, make_dataset
+from toolkit_answers import (ANSWERS, ANSWERS_DIR, PRESET, RESULTS_DIR, dataset_digests, dataset_key, error_files,
+                             make_dataset)
 
+from bopbench.datasets.bop import BopDataset
+from bopbench.datasets.results import read_results_table
+from bopbench.evaluation.bop19 import bop19_jobs
+from bopbench.evaluation.estimates import estimate_table
+from bopbench.evaluation.runner import errors_of_jobs
+from bopbench.evaluation.settings import EvalSettings
 from bopbench.pipelines.cli import main
 
 DOC = json.loads(ANSWERS.read_text())
@@ -92,3 +107,52 @@ def test_eval_path_scores_equal_the_toolkit(case, roots, tmp_path, capsys):
         assert ours[k] == pytest.approx(v, abs=TOL), k
     assert scores_file.read_bytes() == ref_file.read_bytes()  # the toolkit's file, byte for byte
     assert 0.0 < min(v for k, v in ref.items() if "time" not in k) <= 1.0
+
+
+LOC = [c for c in CASES if c["task"] == "localization"]
+# relative difference allowed per error value (they are computed in float64 by other code paths)
+REL = 1e-9
+
+
+def _toolkit_errors(case_id: str) -> dict[tuple, float]:
+    """``{(metric, tau index or 0, scene, im, obj, est_id, gt_id): error}`` of the stored files."""
+    settings = EvalSettings()
+    out = {}
+    for f in error_files(case_id, "localization"):
+        kind = f.parent.name.split("_")[0].removeprefix("error=")
+        col = 0
+        if kind == "vsd":
+            tau = float(re.search(r"tau=([0-9.]+)", f.parent.name).group(1))
+            col = int(np.argmin(np.abs(np.asarray(settings.vsd_taus) - tau)))
+        for e in json.loads(f.read_text()):
+            for gt_id, vals in e["errors"].items():
+                out[(kind, col, e["scene_id"], e["im_id"], e["obj_id"], e["est_id"], int(gt_id))] = float(vals[0])
+    return out
+
+
+def _our_errors(root, case) -> dict[tuple, float]:
+    ds = BopDataset.open(root, case.get("layout") or "synth")
+    tab = estimate_table(read_results_table(RESULTS_DIR / case["csv_name"]))
+    jobs, _, _ = bop19_jobs(tab, ds.targets_bop19())
+    out = {}
+    for res in errors_of_jobs(ds, jobs, ("vsd", "mssd", "mspd"), EvalSettings(), 1, False, "errors"):
+        j = res.job
+        for metric, err in res.errors.items():
+            for e in range(err.shape[0]):
+                for g in np.nonzero(j.est_obj[e] == res.gt_obj)[0]:
+                    for col in range(err.shape[2]):
+                        out[(metric, col, j.scene_id, j.im_id, int(j.est_obj[e]), int(j.est_id[e]), int(g))] = \
+                            float(err[e, g, col])
+    return out
+
+
+@pytest.mark.parametrize("case", LOC, ids=[c["id"] for c in LOC])
+def test_errors_equal_the_toolkit_estimate_by_estimate(case, roots):
+    want = _toolkit_errors(case["id"].split("/")[0])
+    assert want, f"{case['id']}: no stored error files"
+    got = _our_errors(roots[(case["dataset_seed"], case.get("layout"))], case)
+    missing = sorted(set(want) - set(got))[:5]
+    assert not missing, f"estimates the toolkit scored and bopbench did not: {missing}"
+    bad = [(k, want[k], got[k]) for k in want
+           if not (want[k] == got[k] or (math.isfinite(want[k]) and abs(got[k] - want[k]) <= REL * max(1.0, abs(want[k]))))]
+    assert not bad, f"{len(bad)} of {len(want)} errors differ, e.g. {bad[:5]}"

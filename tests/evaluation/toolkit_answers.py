@@ -110,6 +110,24 @@ def toolkit_file(case_id: str, task: str) -> Path:
     return TOOLKIT_DIR / case_id / task / scores_name(task)
 
 
+def error_files(case_id: str, task: str) -> list[Path]:
+    """The toolkit's per-estimate error files stored for a case and task
+    (``errors/error=<type>.../errors_<scene>.json``)."""
+    return sorted((TOOLKIT_DIR / case_id / task / "errors").glob("error=*/errors_*.json"))
+
+
+def store_error_files(case_id: str, task: str, result_eval_dir: Path) -> int:
+    """Copy the toolkit's ``error=*/errors_*.json`` of one scored CSV (``result_eval_dir`` = its
+    eval folder) next to its scores file; how many."""
+    n = 0
+    for f in sorted(Path(result_eval_dir).glob("error=*/errors_*.json")):
+        dst = TOOLKIT_DIR / case_id / task / "errors" / f.parent.name / f.name
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        dst.write_bytes(f.read_bytes())
+        n += 1
+    return n
+
+
 def csv_name(case_id: str, dataset: str) -> str:
     """``<method>_<dataset>-test.csv`` with the case id as the method (no '_')."""
     return f"{case_id}_{dataset}-test.csv"
@@ -186,6 +204,8 @@ def record(work: Path, redo_all: bool = False) -> dict:
             out = toolkit_file(case_id, task)
             out.parent.mkdir(parents=True, exist_ok=True)
             out.write_bytes((eval_dir / csv.stem / scores_name(task)).read_bytes())
+            if task == "localization":
+                store_error_files(case_id, task, eval_dir / csv.stem)
             scores = {k: v for k, v in ref.items() if k not in ("seconds", "command")}
             print(f"{case_id} {task}: {scores} ({ref['seconds']:.0f} s)", flush=True)
             doc["cases"].append({

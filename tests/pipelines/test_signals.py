@@ -33,19 +33,22 @@ SCRIPT = textwrap.dedent("""
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.interrupts import run_stoppable
     from bopbench.pipelines.run import RunOptions, run_benchmark
-    root, d, workers = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
-    os.environ["TOY_SLEEP"] = "0.15"  # each online node
-    opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",), ("sa", "sb")], cfg=build_config(),
-                      out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), evaluate=True, track=True,
-                      threads=1, workers=workers or None, tracking_uri=f"sqlite:///{{d / 'mlflow.db'}}",
-                      progress=False, bootstrap=0)
+
 
     def work():
+        root, d, workers = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
+        opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",), ("sa", "sb")], cfg=build_config(),
+                          out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), evaluate=True,
+                          track=True, threads=1, workers=workers or None,
+                          tracking_uri=f"sqlite:///{{d / 'mlflow.db'}}", progress=False, bootstrap=0)
         print("started", flush=True)  # the handlers are in place
         run_benchmark(opts)
         return 0
 
-    sys.exit(run_stoppable(work, "killed.py"))
+
+    if __name__ == "__main__":  # LocalCluster workers import this file again
+        os.environ["TOY_SLEEP"] = "0.15"  # each online node (the workers inherit it)
+        sys.exit(run_stoppable(work, "killed.py"))
 """)
 N_DELAYS = 16  # threaded scheduler
 N_DELAYS_CLUSTER = 4
@@ -70,8 +73,9 @@ def _statuses(work: Path) -> list[str]:
 
 def _results(work: Path) -> dict[str, list[str]]:
     """The results CSVs' rows without their time column (node seconds differ from run to run)."""
-    return {str(p.relative_to(work / "out")): [r.rsplit(",", 1)[0] for r in p.read_text().splitlines()]
-            for p in sorted((work / "out").rglob("*.csv"))}
+    out = work / "out" / "mini"
+    return {str(p.relative_to(out)): [r.rsplit(",", 1)[0] for r in p.read_text().splitlines()]
+            for p in sorted(out.rglob("*.csv"))}
 
 
 def _baseline(mini_root, work: Path, workers: int) -> tuple[float, dict]:

@@ -34,9 +34,9 @@ import sys
 from pathlib import Path
 
 from bopbench.core.errors import BopbenchError, ConfigError, DataError
-from bopbench.pipelines.run import MAX_ENSEMBLE_SEGMENTERS
+from bopbench.pipelines.ensembles import MAX_ENSEMBLE_SEGMENTERS
 
-# Segmenters compared by `bopbench bench` on the synthetic dataset: each alone and their union.
+# Segmenters compared by `bopbench bench` on the synthetic dataset: every ensemble of them.
 BENCH_SYNTH_SEGMENTERS = ("tight", "bloated", "noisy")
 # Config used by `bopbench bench` on the synthetic dataset (fits a few minutes on 2 cores).
 BENCH_SYNTH_PRESET = "freezev2-fast"
@@ -180,9 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="what `make bench` runs: the ensemble comparison table",
                        description="On the synthetic dataset (generated if absent; config freezev2-fast unless "
-                       "--config): each simulated segmenter alone and their union. With --dataset NAME: on "
-                       "BOP_ROOT/NAME, each segmenter of --segmentation a,b alone and their union. Prints the "
-                       "table of AR and FPS per ensemble, then builds the report of this bench.")
+                       "--config): every ensemble of the simulated segmenters tight, bloated, noisy (each alone, each "
+                       "pair, all three). With --dataset NAME: on BOP_ROOT/NAME, every ensemble of the segmenters "
+                       "of --segmentation a,b,... (default: every segmenter with a detections file); above "
+                       f"{MAX_ENSEMBLE_SEGMENTERS} segmenters each alone and their union, unless --all-ensembles. "
+                       "Prints the table of AR and FPS per ensemble, then builds the report of this bench.")
     p.add_argument("--dataset", default="synth")
     p.add_argument("--synth-root", type=Path, default=Path("./data/synth-default"),
                    help="where the synthetic dataset lives (SYNTH_ROOT/synth)")

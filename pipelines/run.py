@@ -164,9 +164,7 @@ def parse_ensembles(segmentation: str | None, ensembles: str | None) -> list[tup
     return out
 
 
-MAX_ENSEMBLE_SEGMENTERS = 5
-"""Above this many segmenters a bench runs each alone and their union, not all 2^K - 1 subsets,
-unless asked to (``--all-ensembles``): 6 segmenters would be 63 ensembles."""
+from bopbench.pipelines.ensembles import MAX_ENSEMBLE_SEGMENTERS  # noqa: E402  (the parser's limit, defined once)
 
 
 def every_ensemble(segmenters: tuple[str, ...], all_ensembles: bool = False) -> tuple[list[tuple[str, ...]], str | None]:

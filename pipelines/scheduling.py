@@ -3,34 +3,48 @@
 A graph is a plain Dask task dict ``{cache_key: (node_fn, ctx, key, ..., dep_key, ...)}``;
 dependency keys among the arguments are replaced by their node's metadata by Dask. Every
 key of the graph is requested, so the executor gets every node's small metadata back and
-shows one progress bar per stage (tqdm, on stderr).
+shows one progress display per stage on stderr: a tqdm bar on a terminal, else (a log file, CI)
+one line when the stage's last node is done.
 """
 from __future__ import annotations
 
 import contextlib
+import logging
 import sys
+import time
 from collections import defaultdict
 
 from bopbench.core.errors import ConfigError
 from bopbench.pipelines.cache import stage_of
 
+log = logging.getLogger(__name__)
+
 
 class _Bars:
-    """One tqdm bar per stage, created lazily; ``on_node(stage, done, total)`` after every node."""
+    """One progress display per stage: a tqdm bar created lazily where stderr is a terminal, else
+    one INFO log line when the stage's last node is done; ``on_node(stage, done, total)`` after
+    every node."""
 
     def __init__(self, totals: dict[str, int], enabled: bool, on_node=None):
         self.totals = totals
         self.enabled = enabled
+        self.terminal = enabled and sys.stderr.isatty()
         self.on_node = on_node
         self.done: dict[str, int] = defaultdict(int)
         self.bars: dict = {}
+        self.t0 = time.perf_counter()
 
     def update(self, key: str) -> None:
         stage = stage_of(key)
         self.done[stage] += 1
+        total = self.totals.get(stage, 0)
         if self.on_node is not None:
-            self.on_node(stage, self.done[stage], self.totals.get(stage, 0))
+            self.on_node(stage, self.done[stage], total)
         if not self.enabled:
+            return
+        if not self.terminal:
+            if self.done[stage] == total:
+                log.info("%16s: %d node(s) done after %.1f s", stage, total, time.perf_counter() - self.t0)
             return
         from tqdm import tqdm
 

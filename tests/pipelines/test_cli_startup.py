@@ -21,7 +21,8 @@ print(json.dumps({"rc": rc, "out": buf.getvalue(), "loaded": sorted(sys.modules)
 """
 
 
-@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["presets"], ["bench", "--help"], ["run", "--help"]])
+@pytest.mark.parametrize("argv", [["--version"], ["--help"], ["presets"], ["bench", "--help"], ["run", "--help"],
+                                  ["doctor", "--help"]])
 def test_light_commands_import_no_heavy_library(argv):
     res = subprocess.run([sys.executable, "-c", PROBE, *argv], capture_output=True, text=True, check=True)
     probe = json.loads(res.stdout.splitlines()[-1])

@@ -1,0 +1,58 @@
+"""Quiet by default: `make bench`'s command prints its table and report path, bopbench's own
+lines, and no third-party progress bar, log line or Python warning; -v brings them back."""
+from __future__ import annotations
+
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipelines_helpers import FAST
+
+# tqdm's bar ("  45%|████▌     | 5/11 [00:01<00:02, 3.2it/s]"), MLflow's download bars, a Python warning
+# ("...: DeprecationWarning: ..."), and a library's log line in MLflow's format ("2026/12/18 13:23:28 INFO mlflow...")
+PROGRESS_BAR = re.compile(r"\d+%\|.*\||Downloading artifacts|\d+(\.\d+)?(it|node)/s\]")
+PY_WARNING = re.compile(r"\b[A-Z]\w*Warning\b|warnings\.warn")
+LIBRARY_LOG = re.compile(r"^\d{4}/\d\d/\d\d \d\d:\d\d:\d\d (DEBUG|INFO|WARNING) (?!bopbench)", re.M)
+OUR_ENV = ("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "MLFLOW_LOGGING_LEVEL")  # set by an in-process main()
+
+
+def _bopbench(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    env = {k: v for k, v in os.environ.items() if k not in OUR_ENV}
+    exe = Path(sys.executable).parent / "bopbench"
+    return subprocess.run([str(exe), *args], cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+
+
+def noise(text: str) -> list[str]:
+    """The lines of ``text`` (\\r splits tqdm's redraws) that a normal run must not print."""
+    lines = re.split(r"[\r\n]+", text)
+    return [ln for ln in lines if PROGRESS_BAR.search(ln) or PY_WARNING.search(ln) or LIBRARY_LOG.match(ln)]
+
+
+def test_noise_patterns_match_the_libraries_lines():
+    """The patterns recognise what tqdm, MLflow and Python print (so the test below can fail)."""
+    assert noise("Downloading artifacts: 100%|██████████| 1/1 [00:00<00:00, 16384.00it/s]")
+    assert noise("x.py:3: DeprecationWarning: pkg_resources is deprecated")
+    assert noise("2026/12/18 13:23:28 INFO mlflow.store.db.utils: Creating initial MLflow database tables...")
+    assert not noise("tight+bloated     2   0   0.517   0.540   0.500   0.510  [0.433, 0.600]   2.126")
+
+
+@pytest.mark.timeout(600)
+def test_make_bench_command_is_quiet(tiny_synth_root, tmp_path):
+    """`make bench`'s command line on the tiny synthetic dataset (one image, reduced settings), as a
+    subprocess whose stdout and stderr are not terminals (a log file, CI)."""
+    res = _bopbench("bench", "--dataset", "synth", "--bop-root", str(tmp_path / "bop"), "--synth-root",
+                    str(tiny_synth_root), "--synth-preset", "tiny", "--out", "out", "--experiment", "bopbench",
+                    "--limit-images", "1", "--ensembles", "tight;tight,noisy", "--set", *FAST, cwd=tmp_path)
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert "tight+noisy" in res.stdout and "report: " in res.stdout
+    assert noise(res.stdout + "\n" + res.stderr) == []
+    assert "query_caching: 3 node(s) done after" in res.stderr  # one line per stage instead of a bar
+
+    loud = _bopbench("-v", "report", "--tracking-uri", f"sqlite:///{tmp_path / 'out' / 'mlflow.db'}",
+                     "--out", "report-v", "--overlays", "0", cwd=tmp_path)
+    assert loud.returncode == 0, loud.stdout + loud.stderr
+    assert any("Downloading artifacts" in ln for ln in noise(loud.stderr))  # -v: the library's bars again

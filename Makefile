@@ -1,6 +1,6 @@
 # bopbench — two commands do the whole set-up on a fresh machine:
 #   make setup   (creates .venv, installs system libs where root, torch (CPU build unless an NVIDIA GPU is
-#                 present; TORCH=cpu|cuda to choose), the project and its test and dinov2 extras; OSMESA=1: OSMesa too)
+#                 present; TORCH=cpu|cuda to choose), the project and its test, dinov2 and docs extras; OSMESA=1: OSMesa too)
 #   make test    (runs the whole test suite; runs `make setup` first if needed)
 SHELL := /bin/bash
 PYTHON ?= python3
@@ -24,7 +24,7 @@ SYNTH_ROOT ?= ./data/synth-default
 # The stamp depends on pyproject.toml and on this checkout's path (the install is editable).
 STAMP := $(VENV)/.installed-$(shell (cat pyproject.toml; echo $(CURDIR)) | sha1sum | cut -c1-12)
 
-.PHONY: setup test perf bench report ui clean sysdeps
+.PHONY: setup test perf bench report ui docs clean sysdeps
 
 setup: $(STAMP)
 
@@ -37,7 +37,7 @@ $(STAMP): pyproject.toml
 	$(PIP) install -q --upgrade pip setuptools wheel
 	@# torch first: the CUDA build where an NVIDIA GPU is present, else a CPU build (TORCH=cpu|cuda to choose)
 	@bash .ci/install_torch.sh $(PY)
-	$(PIP) install -q -e ".[test,dinov2]"
+	$(PIP) install -q -e ".[test,dinov2,docs]"
 	@# OSMesa (opt-in, OSMESA=1) needs PyOpenGL >= 3.1.4, past pyrender's ==3.1.0 pin (pip check then
 	@# reports that pin); EGL, the default, renders with 3.1.0.
 	$(if $(filter 1,$(OSMESA)),$(PIP) install -q --upgrade "PyOpenGL>=3.1.7",)
@@ -65,6 +65,11 @@ report: setup
 ui: setup
 	MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false $(VENV)/bin/mlflow ui --host 127.0.0.1 --port 5000 --workers 1 \
 		--backend-store-uri sqlite:///$(OUT)/mlflow.db
+
+# The documentation site (MkDocs, Material theme) into build/site/: strict (a broken link, a missing page or a
+# broken anchor fails), the reference pages generated from the code, every internal link of the HTML checked.
+docs: setup
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict --quiet
 
 clean:
 	rm -rf .bopbench-cache $(OUT) build *.egg-info

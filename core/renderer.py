@@ -54,16 +54,13 @@ class Renderer:
         4x multisampling, whose depth read-back is one sub-pixel sample, not the centre);
         ``depth_bits`` 16 / 24 / 32 sets the z-buffer precision. ``msaa=False, depth_bits=16``
         reproduces the BOP toolkit's vispy depth renderer (single-sample FBO, 16-bit depth)."""
-        import pyrender  # imported late: PYOPENGL_PLATFORM must be set first
-
-        self._pyrender = pyrender
         self.width = int(width)
         self.height = int(height)
         self.znear = float(znear)
         self.zfar = float(zfar)
-        self._renderer = pyrender.OffscreenRenderer(self.width, self.height)
+        self._pyrender, self._renderer = _offscreen(self.width, self.height)
         _keep_egl_display(self._renderer)
-        self._scene = pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.full(3, 0.5))
+        self._scene = self._pyrender.Scene(bg_color=np.zeros(4), ambient_light=np.full(3, 0.5))
         self._meshes: dict = {}
         self._cam_node = None
         self._light_node = None
@@ -254,6 +251,26 @@ class Renderer:
         if self._renderer is not None:
             self._renderer.delete()
             self._renderer = None
+
+
+RENDER_FIX = ("headless rendering needs EGL (PYOPENGL_PLATFORM=egl EGL_PLATFORM=surfaceless, the EGL/Mesa "
+              "libraries: `make sysdeps` as root) or OSMesa (PYOPENGL_PLATFORM=osmesa after `make setup OSMESA=1`); "
+              "`bopbench doctor` checks it")
+
+
+def _offscreen(width: int, height: int):
+    """``(pyrender, OffscreenRenderer)``; a platform that cannot make a context is a BackendError saying
+    which platform was asked for, what failed and how to mend it."""
+    platform = os.environ.get("PYOPENGL_PLATFORM", "")
+    try:
+        import pyrender  # imported late: PYOPENGL_PLATFORM must be set first
+
+        return pyrender, pyrender.OffscreenRenderer(width, height)
+    except Exception as exc:  # ImportError (no libEGL/libOSMesa), ValueError (unknown platform), GL errors
+        from .errors import BackendError
+
+        raise BackendError(f"offscreen rendering failed with PYOPENGL_PLATFORM={platform!r}: "
+                           f"{type(exc).__name__}: {exc}; {RENDER_FIX}") from exc
 
 
 def _pose_matrix(R, t) -> np.ndarray:

@@ -87,7 +87,8 @@ def numba_cache() -> Check:
                      "export NUMBA_CACHE_DIR=$HOME/.cache/numba (any writable folder), then rerun")
     import numba
 
-    where = os.environ.get("NUMBA_CACHE_DIR") or "beside the installed package or in the user's cache"
+    cache = getattr(getattr(fpfh_kernel._pairs_within, "_cache", None), "_cache_path", None)  # numba's own record
+    where = cache or os.environ.get("NUMBA_CACHE_DIR") or "beside the installed package or in the user's cache"
     return Check("numba cache", True, f"numba {numba.__version__}: FPFH kernel ready in {dt:.1f} s "
                  f"(cache: {where}; the first use on a machine compiles it, ~10 s)")
 

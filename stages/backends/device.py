@@ -35,7 +35,7 @@ def torch_device(spec: str) -> torch.device:
         build = f"torch {torch.__version__}" + (" (a CPU-only build)" if torch.version.cuda is None else "")
         raise BackendError(
             f"backends.device={spec!r}: CUDA is not available here ({build}); "
-            "install a CUDA build of torch on a machine with an NVIDIA GPU (README: GPU), or set backends.device=cpu"
+            "install a CUDA build of torch on a machine with an NVIDIA GPU (docs/clusters.md: GPU), or set backends.device=cpu"
         )
     dev = torch.device(spec.strip())
     n = torch.cuda.device_count()

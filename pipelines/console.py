@@ -34,6 +34,19 @@ _THIRD_PARTY = ("mlflow", "alembic", "distributed", "dask", "numba", "urllib3", 
 _HANDLER_NAME = "bopbench-console"
 
 
+class _StderrHandler(logging.StreamHandler):
+    """A handler writing to whatever ``sys.stderr`` is when a record is emitted (a caller that swaps
+    ``sys.stderr`` after set-up, as a test's capture does, still gets the lines)."""
+
+    @property
+    def stream(self):
+        return sys.stderr
+
+    @stream.setter
+    def stream(self, _value) -> None:
+        pass
+
+
 class _Formatter(logging.Formatter):
     """``message`` for INFO from bopbench, ``warning: message`` / ``error: message`` above; with -v
     every line says its time, level and logger."""
@@ -69,7 +82,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None) -> 
 
 def configure_output(verbosity: int = NORMAL) -> None:
     """Set up logging, warnings and the libraries' own output for one CLI invocation."""
-    handler = logging.StreamHandler(sys.stderr)
+    handler = _StderrHandler()
     handler.setFormatter(_Formatter(verbosity))
     handler.set_name(_HANDLER_NAME)
     root = logging.getLogger()

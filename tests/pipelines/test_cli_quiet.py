@@ -56,3 +56,25 @@ def test_make_bench_command_is_quiet(tiny_synth_root, tmp_path):
                      "--out", "report-v", "--overlays", "0", cwd=tmp_path)
     assert loud.returncode == 0, loud.stdout + loud.stderr
     assert any("Downloading artifacts" in ln for ln in noise(loud.stderr))  # -v: the library's bars again
+
+
+def test_own_warnings_print_one_line_and_library_warnings_only_with_v(monkeypatch, capsys):
+    """A warning raised in bopbench's code is one 'warning:' line; one raised in a library is hidden
+    unless -v (then logged with its file, line and category)."""
+    import logging
+    import warnings
+
+    import bopbench.pipelines.console as console
+
+    monkeypatch.setattr(warnings, "showwarning", warnings.showwarning)  # restored after the test
+    monkeypatch.setattr(logging.getLogger(), "handlers", list(logging.getLogger().handlers))
+    library = str(Path(logging.__file__))  # a file outside bopbench
+    for verbosity, shown in ((console.NORMAL, False), (console.VERBOSE, True)):
+        console.configure_output(verbosity)
+        with warnings.catch_warnings():
+            warnings.simplefilter("always")
+            warnings.warn_explicit("ours: mend it so", RuntimeWarning, console.__file__, 1)
+            warnings.warn_explicit("theirs: deprecated", DeprecationWarning, library, 1)
+        err = capsys.readouterr().err
+        assert ("warning: ours: mend it so" in err) or ("bopbench: ours: mend it so" in err), err
+        assert ("DeprecationWarning: theirs: deprecated" in err) is shown, err

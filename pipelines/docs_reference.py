@@ -59,7 +59,8 @@ def cli_reference(parser: argparse.ArgumentParser | None = None) -> str:
              "```text", ap.format_usage().strip(), "```", "", ap.description or "", "", *_option_rows(ap), ""]
     helps = {a.dest: a.help for a in sub._choices_actions}
     for name, p in sub.choices.items():
-        lines += [f"## bopbench {name}", "", helps.get(name, "") + ".", "", p.description or "", "",
+        summary = helps.get(name) or ""
+        lines += [f"## bopbench {name}", "", summary[:1].upper() + summary[1:] + ".", "", p.description or "", "",
                   "```text", p.format_usage().strip(), "```", "", *_option_rows(p), ""]
     return "\n".join(lines)
 

@@ -9,7 +9,7 @@ eval_bop19_pose.py, side by side, same CSV, same dataset, same number of workers
 - the CSV: GT poses perturbed at random (``evaluation.perturb.perturbed_estimates``);
 - each side runs in its own child process; wall time and peak resident memory (the child and
   its children) are measured; the toolkit runs when BOP_TOOLKIT_DIR / BOP_TOOLKIT_PYTHON are
-  set (see README "Evaluation"), and its scores are printed beside ours;
+  set (see docs/evaluation.md), and its scores are printed beside ours;
 - memory for a large dataset: the scenes are replicated by symbolic links into a dataset of
   ``--memory-images`` images (real files, real evaluation of every image; 0 = skip).
 

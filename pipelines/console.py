@@ -8,8 +8,9 @@ Quiet by default, loud on request (``-v``, ``-vv``; ``-q`` for warnings and erro
 - a Python warning raised by bopbench's own code is printed as one ``warning:`` line; one raised in
   a third-party library (deprecations and the like, nothing the user can act on) is logged at
   DEBUG, so it shows with ``-v`` only;
-- MLflow's artifact-download progress bars are off (``MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR``),
-  unless ``-v`` or the variable is set already.
+- MLflow's artifact-download progress bars are off (``MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR``), and so is
+  Dask distributed's INFO logging (``DASK_LOGGING__DISTRIBUTED``), unless ``-v`` or the variable is set
+  already.
 
 :func:`configure_output` is called once by the CLI's ``main``, before any heavy import.
 """
@@ -100,6 +101,9 @@ def configure_output(verbosity: int = NORMAL) -> None:
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "INFO" if verbosity >= VERBOSE else "WARNING")
     if verbosity < VERBOSE:
         os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+        # Dask's distributed sets its loggers from its config when imported (INFO: a LocalCluster's start-up
+        # and shut-down chatter); the variable reaches the worker processes too
+        os.environ.setdefault("DASK_LOGGING__DISTRIBUTED", "warning")
     warnings.showwarning = _show_warning
     if verbosity >= VERBOSE:
         warnings.simplefilter("default")  # deprecations too, each once per place

@@ -17,7 +17,10 @@ from pipelines_helpers import FAST
 PROGRESS_BAR = re.compile(r"\d+%\|.*\||Downloading artifacts|\d+(\.\d+)?(it|node)/s\]")
 PY_WARNING = re.compile(r"\b[A-Z]\w*Warning\b|warnings\.warn")
 LIBRARY_LOG = re.compile(r"^\d{4}/\d\d/\d\d \d\d:\d\d:\d\d (DEBUG|INFO|WARNING) (?!bopbench)", re.M)
-OUR_ENV = ("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "MLFLOW_LOGGING_LEVEL")  # set by an in-process main()
+OUR_ENV = ("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "MLFLOW_LOGGING_LEVEL", "DASK_LOGGING__DISTRIBUTED")  # set by main()
+# what distributed logs at INFO when a LocalCluster starts and stops
+DASK_CHATTER = ("Scheduler at", "Start Nanny", "Registering Worker", "Starting worker", "Receive client connection",
+                "jupyter-server-proxy", "close-stream")
 
 
 def _bopbench(*args: str, cwd: Path) -> subprocess.CompletedProcess:
@@ -51,6 +54,15 @@ def test_make_bench_command_is_quiet(tiny_synth_root, tmp_path):
     assert "tight+noisy" in res.stdout and "report: " in res.stdout
     assert noise(res.stdout + "\n" + res.stderr) == []
     assert "query_caching: 3 node(s) done after" in res.stderr  # one line per stage instead of a bar
+
+    # on a Dask LocalCluster (warm cache: the bench's nodes): no start-up / shut-down chatter from distributed
+    cluster = _bopbench("run", "--dataset", "synth", "--bop-root", str(tiny_synth_root), "--segmentation", "tight",
+                        "--config", "freezev2-fast", "--limit-images", "1", "--set", *FAST, "--workers", "1",
+                        "--no-track", "--out", "out-cluster", cwd=tmp_path)
+    assert cluster.returncode == 0, cluster.stdout + cluster.stderr
+    assert "dask dashboard:" in cluster.stderr  # bopbench's own line about the cluster
+    chatter = [ln for ln in cluster.stderr.splitlines() if any(w in ln for w in DASK_CHATTER)]
+    assert noise(cluster.stdout + "\n" + cluster.stderr) == [] and chatter == []
 
     loud = _bopbench("-v", "report", "--tracking-uri", f"sqlite:///{tmp_path / 'out' / 'mlflow.db'}",
                      "--out", "report-v", "--overlays", "0", cwd=tmp_path)

@@ -5,6 +5,7 @@ site_dir: build/site
 use_directory_urls: false
 theme:
   name: material
+  font: false   # system fonts: the site fetches nothing from the network
   features:
     - navigation.sections
     - content.code.copy

@@ -682,8 +682,9 @@ COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_ev
             "track": cmd_track, "doctor": cmd_doctor}
 
 
-def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``bopbench`` console command; returns the exit status."""
+def main(argv: list[str] | None = None, console: bool = False) -> int:
+    """The ``bopbench`` command with ``argv``; returns the exit status. ``console``: this process ends
+    with the command (see :func:`console_main`)."""
     args = build_parser().parse_args(argv)
     from bopbench.pipelines.console import QUIET, configure_output
 
@@ -692,7 +693,7 @@ def main(argv: list[str] | None = None) -> int:
         args.no_progress = True
     try:
         if args.command in ("run", "bench", "track"):  # a killed run's MLflow runs end KILLED, not RUNNING
-            return _stoppable(args)
+            return _stoppable(args, console)
         return COMMANDS[args.command](args)
     except BopbenchError as exc:
         print(f"bopbench {args.command}: error: {exc}", file=sys.stderr)
@@ -706,12 +707,19 @@ def main(argv: list[str] | None = None) -> int:
         return getattr(exc, "exit_status", 130)
 
 
-def _stoppable(args) -> int:
+def _stoppable(args, console: bool) -> int:
     """A command whose work SIGINT / SIGTERM stop at its next safe point (130 / 143)."""
     from bopbench.pipelines import interrupts
 
-    return interrupts.run_stoppable(lambda: COMMANDS[args.command](args), f"bopbench {args.command}")
+    return interrupts.run_stoppable(lambda: COMMANDS[args.command](args), f"bopbench {args.command}",
+                                    exit_after=console)
+
+
+def console_main() -> None:
+    """Entry point of the ``bopbench`` console script: :func:`main`, and the process ends with it (a
+    signal after the work, while the interpreter shuts down, still exits 130 / 143)."""
+    sys.exit(main(console=True))
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    console_main()

@@ -12,6 +12,7 @@ cache whole (every entry is written to a temporary file and renamed).
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import threading
@@ -50,11 +51,21 @@ def _record(signum, frame) -> None:
     _requested.append(signum)
 
 
+def _exit_now(signum, frame) -> None:
+    """After the work: nothing is left to save, so a signal ends the process at once, with its status."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(128 + signum)
+
+
 @contextlib.contextmanager
-def stop_on_signals():
-    """Within the block, SIGINT and SIGTERM only record a stop request (see the module doc); the
-    previous handlers are restored after, and the record cleared. Outside the main thread (where
-    handlers cannot be set) the block runs unchanged."""
+def stop_on_signals(exit_after: bool = False):
+    """Within the block, SIGINT and SIGTERM only record a stop request (see the module doc). After
+    it the previous handlers come back, or, with ``exit_after`` (a process that ends when the block
+    does: the console command), handlers that end the process at once with 128 + the signal, so a
+    signal during the interpreter's shutdown gives that status too, without a traceback. Outside the
+    main thread (where handlers cannot be set) the block runs unchanged."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -64,15 +75,15 @@ def stop_on_signals():
         yield
     finally:
         for s, h in previous.items():
-            signal.signal(s, h)
+            signal.signal(s, _exit_now if exit_after else h)
         _requested.clear()
 
 
-def run_stoppable(work: Callable[[], int], label: str) -> int:
-    """``work()``'s exit status, run under :func:`stop_on_signals`: a stop at a safe point returns
-    130 (SIGINT) / 143 (SIGTERM) with one line on stderr; a signal that came after the last safe point
-    (the work complete and recorded) returns that status too, and says so."""
-    with stop_on_signals():
+def run_stoppable(work: Callable[[], int], label: str, exit_after: bool = False) -> int:
+    """``work()``'s exit status, run under :func:`stop_on_signals` (``exit_after`` as there): a stop at
+    a safe point returns 130 (SIGINT) / 143 (SIGTERM) with one line on stderr; a signal that came after
+    the last safe point (the work complete and recorded) returns that status too, and says so."""
+    with stop_on_signals(exit_after):
         try:
             status = work()
         except RunInterrupted as exc:

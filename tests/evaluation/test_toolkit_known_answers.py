@@ -110,8 +110,12 @@ def test_eval_path_scores_equal_the_toolkit(case, roots, tmp_path, capsys):
 
 
 LOC = [c for c in CASES if c["task"] == "localization"]
-# relative difference allowed per error value (they are computed in float64 by other code paths)
-REL = 1e-9
+# Difference allowed per error value. MSSD and MSPD are computed in float64 by other code paths:
+# relative 1e-12, or 1e-9 mm / px near 0 (measured: 1e-13 relative, 1.2e-13 px absolute). VSD is the fraction of the pixels of the two visible masks
+# that disagree in depth; the toolkit's vispy renderer and ours may rasterise a few boundary pixels
+# of the estimate differently (measured: 0 to 0.00075 on the recorded cases, R not a rotation being
+# the largest), while the scores, thresholded every 0.05, are equal: absolute 0.002.
+TOLERANCE = {"mssd": (1e-12, 1e-9), "mspd": (1e-12, 1e-9), "vsd": (0.0, 0.002)}
 
 
 def _toolkit_errors(case_id: str) -> dict[tuple, float]:
@@ -153,6 +157,9 @@ def test_errors_equal_the_toolkit_estimate_by_estimate(case, roots):
     got = _our_errors(roots[(case["dataset_seed"], case.get("layout"))], case)
     missing = sorted(set(want) - set(got))[:5]
     assert not missing, f"estimates the toolkit scored and bopbench did not: {missing}"
-    bad = [(k, want[k], got[k]) for k in want
-           if not (want[k] == got[k] or (math.isfinite(want[k]) and abs(got[k] - want[k]) <= REL * max(1.0, abs(want[k]))))]
+    def close(k):
+        rel, ab = TOLERANCE[k[0]]
+        return want[k] == got[k] or (math.isfinite(want[k]) and abs(got[k] - want[k]) <= max(ab, rel * abs(want[k])))
+
+    bad = [(k, want[k], got[k]) for k in want if not close(k)]
     assert not bad, f"{len(bad)} of {len(want)} errors differ, e.g. {bad[:5]}"

@@ -48,7 +48,7 @@ SCRIPT = textwrap.dedent("""
 
     if __name__ == "__main__":  # LocalCluster workers import this file again
         os.environ["TOY_SLEEP"] = "0.15"  # each online node (the workers inherit it)
-        sys.exit(run_stoppable(work, "killed.py"))
+        sys.exit(run_stoppable(work, "killed.py", exit_after=True))  # as the console command
 """)
 N_DELAYS = 16  # threaded scheduler
 N_DELAYS_CLUSTER = 4

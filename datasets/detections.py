@@ -120,3 +120,69 @@ def detection_record(d: Detection) -> dict:
 def write_detections(path: Path | str, detections: Iterable[Detection]) -> Path:
     """Write detections as a BOP default-detections JSON list (one entry per line, sorted keys)."""
     return write_json(path, [detection_record(d) for d in detections])
+
+
+# -- the COCO results of BOP22 tasks 5/6 (segmentation, 2D detection) ----------------------------
+
+def _check_compressed(path: Path, i: int, seg: dict) -> None:
+    from bopbench.core.rle import rle_decode_string
+
+    h, w = seg["size"]
+    try:
+        total = sum(rle_decode_string(seg["counts"]))
+    except ValueError as exc:
+        raise DataError(f"{path} entry {i} [segmentation.counts]: the compressed RLE does not decode ({exc})") from None
+    if total != h * w:
+        raise DataError(f"{path} entry {i} [segmentation.counts]: the compressed RLE decodes to {total} pixels, "
+                        f"expected H*W = {h}*{w} = {h * w}")
+
+
+def _check_coco_entry(path: Path, i: int, e, ann_type: str) -> None:
+    if not isinstance(e, dict):
+        raise DataError(f"{path} entry {i}: expected a JSON object, got {type(e).__name__}")
+    need = ("scene_id", "image_id", "category_id", "score") + (("segmentation",) if ann_type == "segm" else ("bbox",))
+    for k in need:
+        if k not in e:
+            raise DataError(f"{path} entry {i}: missing key '{k}' (a {ann_type} result needs {', '.join(need)})")
+    for k in ("scene_id", "image_id", "category_id"):
+        if not (_is_int(e[k]) and isinstance(e[k], int)):
+            raise DataError(f"{path} entry {i} [{k}]: expected an integer, got {e[k]!r:.40}")
+    if not _is_num(e["score"]):
+        raise DataError(f"{path} entry {i} [score]: expected a finite number, got {e['score']!r:.40}")
+    if "bbox" in e and not (isinstance(e["bbox"], list) and (len(e["bbox"]) == 4 or (ann_type == "segm" and not e["bbox"]))
+                            and all(_is_num(v) for v in e["bbox"])):
+        raise DataError(f"{path} entry {i} [bbox]: expected [x, y, w, h] (4 finite numbers), got {e['bbox']!r:.60}")
+    if "time" in e and not _is_num(e["time"]):
+        raise DataError(f"{path} entry {i} [time]: expected a finite number (s; -1 if unknown), got {e['time']!r:.40}")
+    if e.get("segmentation") or ann_type == "segm":
+        seg = _check_segmentation(path, i, e["segmentation"])
+        if isinstance(seg["counts"], str):
+            _check_compressed(path, i, seg)
+
+
+def _check_times(path: Path, data: list[dict]) -> None:
+    """One time per image (within 1 ms), as the toolkit's ``check_consistent_timings`` demands."""
+    first: dict[tuple[int, int], tuple[int, float]] = {}
+    for i, e in enumerate(data):
+        t = e.get("time", UNKNOWN_TIME)
+        if t < 0:
+            continue
+        j, t0 = first.setdefault((e["scene_id"], e["image_id"]), (i, t))
+        if abs(t - t0) > 0.001:
+            raise DataError(f"{path} entry {i} [time]: {t} s, but entry {j} of the same image (scene "
+                            f"{e['scene_id']}, image {e['image_id']}) says {t0} s: one time per image")
+
+
+def read_coco_results(path: Path | str, ann_type: str) -> list[dict]:
+    """Read and check a BOP22 COCO results file (the default-detections format) for ``ann_type``
+    ``"segm"`` (needs ``segmentation``) or ``"bbox"`` (needs ``bbox``); entries kept as raw dicts, in
+    file order. Raises DataError naming the file, the entry index and the key (not a list, a missing
+    key, a NaN, an RLE that does not decode, two times for one image)."""
+    path = Path(path)
+    data = read_json(path, " (check the detections path)")
+    if not isinstance(data, list):
+        raise DataError(f"{path}: expected a JSON list of detections, got {type(data).__name__}")
+    for i, e in enumerate(data):
+        _check_coco_entry(path, i, e, ann_type)
+    _check_times(path, data)
+    return data

@@ -28,6 +28,9 @@ TARGETS_FILES = {"localization": "test_targets_bop19.json", "detection": "test_t
 SCENE_CAMERA_FILE = "scene_camera.json"
 SCENE_GT_FILE = "scene_gt.json"
 SCENE_GT_INFO_FILE = "scene_gt_info.json"
+# Per-scene COCO ground truth of the visible masks (BOP22 tasks 5/6): amodal boxes, modal boxes.
+SCENE_GT_COCO_FILE = "scene_gt_coco.json"
+SCENE_GT_COCO_MODAL_FILE = "scene_gt_coco_modal.json"
 # Folder of the default detections, at BOP_ROOT and inside a dataset folder.
 DETECTIONS_DIR = "detections"
 # Image extensions tried, in order, after the layout's own when looking for an image file.

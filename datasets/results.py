@@ -118,17 +118,18 @@ def dataset_split(rn: ResultName) -> str | None:
     return None if DATASET_SPLITS.get(rn.dataset, "test").split("_")[0] == rn.split else rn.split
 
 
-def results_files(paths: Iterable[Path | str]) -> list[Path]:
-    """The results files of ``--results``: files as given, a folder's ``*.csv`` (sorted).
+def results_files(paths: Iterable[Path | str], pattern: str = "*.csv") -> list[Path]:
+    """The results files of ``--results``: files as given, a folder's ``pattern`` files (sorted;
+    ``*.json`` for detections files).
 
     Raises DataError for a path that does not exist, an empty folder, or the same file twice.
     """
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            found = sorted(f for f in p.glob("*.csv") if f.is_file())
+            found = sorted(f for f in p.glob(pattern) if f.is_file())
             if not found:
-                raise DataError(f"{p}: no results file (*.csv) in this folder")
+                raise DataError(f"{p}: no results file ({pattern}) in this folder")
             out += found
         elif p.is_file():
             out.append(p)

@@ -169,8 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--metrics", default=None,
                    help="comma-separated subset of vsd,mssd,mspd (default: all three for localization, "
                         "mssd,mspd for detection); mssd,mspd needs no depth images")
-    p.add_argument("--task", choices=("localization", "detection"), default="localization",
-                   help="localization: BOP19 AR; detection: BOP24 AP")
+    p.add_argument("--task", choices=("localization", "detection", "segmentation", "detection2d"),
+                   default="localization",
+                   help="localization: BOP19 AR; detection: BOP24 AP; segmentation / detection2d: BOP22 COCO AP "
+                        "of default-detections JSON files (masks / boxes), as eval_bop22_coco.py")
+    p.add_argument("--bbox-type", choices=("amodal", "modal"), default="amodal",
+                   help="detection2d: the GT boxes, of the whole object (amodal) or of its visible part (modal)")
     p.add_argument("--workers", type=int, default=1, help="processes computing the pose errors")
     p.add_argument("--json", action="store_true",
                    help="print one JSON object on stdout (a list of them for several files; no progress bar)")
@@ -511,7 +515,33 @@ def _eval_inputs(a) -> list[tuple[Path, object, object]]:
     return out
 
 
+def _cmd_eval_coco(a) -> int:
+    """``bopbench eval --task segmentation|detection2d``: every file checked and scored before any is written."""
+    from bopbench.core.digest import json_safe
+    from bopbench.datasets.bop import BopDataset
+    from bopbench.datasets.results import dataset_split, parse_results_filename, results_files
+    from bopbench.evaluation.coco_eval import evaluate_coco, format_coco_table, write_scores
+
+    results = []
+    for f in results_files(a.results, "*.json"):
+        rn = None if a.dataset else parse_results_filename(f)
+        ds = BopDataset.open(a.dataset_root, a.dataset or rn.dataset, a.split or (rn and dataset_split(rn)))
+        results.append((f, evaluate_coco(ds, f, a.task, a.bbox_type, a.targets_filename)))
+    for f, res in results:
+        res["results_file"] = str(f)
+        if a.eval_path is not None:
+            res["scores_file"] = str(write_scores(a.eval_path, f, res))
+        if not a.json:
+            print(f"{f}:\n{format_coco_table(res)}" + (f"\n  wrote {res['scores_file']}" if a.eval_path else ""))
+    if a.json:
+        out = [r for _, r in results]
+        print(json.dumps(json_safe(out[0] if len(out) == 1 else out)))
+    return 0
+
+
 def cmd_eval(a) -> int:
+    if a.task in ("segmentation", "detection2d"):
+        return _cmd_eval_coco(a)
     from bopbench.datasets.bop import parse_targets
     from bopbench.evaluation import evaluate, format_table
     from bopbench.evaluation.scores_file import write_toolkit_scores

@@ -49,8 +49,8 @@ def _teach(dataset_params) -> None:
         p = _renamed(p, os.path.join(datasets_path, known), os.path.join(datasets_path, dataset_name))
         split_dir = p["split_path"]
         p["scene_ids"] = sorted(int(d) for d in os.listdir(split_dir) if d.isdigit())
-        cam = json.load(open(os.path.join(datasets_path, dataset_name, "camera.json")))
-        if not isinstance(p["im_size"], dict):
+        if dataset_name == "synth":  # a --like layout has its model's image size already
+            cam = json.load(open(os.path.join(datasets_path, dataset_name, "camera.json")))
             p["im_size"] = (int(cam["width"]), int(cam["height"]))
         return p
 

@@ -78,7 +78,7 @@ def scene_gt_coco(ds, scene_id: int, bbox_type: str = "amodal", im_ids: list[int
     src = gt_source(ds, scene_id, bbox_type)
     if src == "shipped":
         return _read_shipped(gt_coco_file(ds, scene_id, bbox_type))
-    masks = _mask_files(ds) if src == "mask_visib" else _rendered(ds)
+    masks = mask_files(ds) if src == "mask_visib" else _rendered(ds)
     return build_scene_gt_coco(ds, scene_id, target_image_ids(ds, scene_id) if im_ids is None else im_ids,
                                masks, bbox_type)
 
@@ -102,7 +102,8 @@ def _rendered(ds) -> MaskSource:
     return rendered_masks(ds)
 
 
-def _mask_files(ds) -> MaskSource:
+def mask_files(ds) -> MaskSource:
+    """The dataset's own ``mask/`` and ``mask_visib/`` PNGs as a :data:`MaskSource`."""
     def masks(scene_id: int, im_id: int):
         n = len(ds.gt(scene_id, im_id))
         return [(ds.mask(scene_id, im_id, i), ds.mask_visib(scene_id, im_id, i)) for i in range(n)]
@@ -146,5 +147,13 @@ def write_scene_gt_coco(ds, scene_id: int, im_ids: list[int] | None = None, bbox
 
     if im_ids is None:
         im_ids = target_image_ids(ds, scene_id)
-    masks = _mask_files(ds) if (ds.scene_path(scene_id) / "mask_visib").is_dir() else _rendered(ds)
+    masks = mask_files(ds) if (ds.scene_path(scene_id) / "mask_visib").is_dir() else _rendered(ds)
     return write_json(gt_coco_file(ds, scene_id, bbox_type), build_scene_gt_coco(ds, scene_id, im_ids, masks, bbox_type))
+
+
+def write_dataset_gt_coco(ds_path: Path, split: str) -> list[Path]:
+    """Write every scene's ``scene_gt_coco.json`` of the dataset folder ``ds_path`` (from its masks)."""
+    from bopbench.datasets.bop import BopDataset
+
+    ds = BopDataset(Path(ds_path).parent, Path(ds_path).name, split)
+    return [write_scene_gt_coco(ds, s) for s in ds.scene_ids]

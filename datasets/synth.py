@@ -31,6 +31,7 @@ from bopbench.datasets import synth_models as sm
 from bopbench.datasets import synth_scenes as ss
 from bopbench.datasets import synth_segmenters as sg
 from bopbench.datasets.bop import image_path, mask_path, model_path, scene_dir
+from bopbench.datasets.coco_gt import write_dataset_gt_coco
 from bopbench.datasets.detections import write_detections
 from bopbench.datasets.layouts import (DETECTIONS_DIR, EVAL_MODELS_DIR, LAYOUTS, LIKE_NAMES, SCENE_CAMERA_FILE,
                                        SCENE_GT_FILE, SCENE_GT_INFO_FILE, TARGETS_FILES, DatasetLayout, check_supported)
@@ -297,6 +298,8 @@ def _generate_group(out_dir: Path, seed: int, p: Preset, layouts: list, cam: "ss
                 write_detections(_fresh_like_detections_path(out_dir, t.layout, seg, seed, p.name), dets)
         _write_info(t.out, seed, p, t.infos, n_inst, len(targets24), {k: len(v) for k, v in detections.items()},
                     cam, t.layout, t.with_gt)
+        if t.with_gt:  # the COCO GT of the BOP22 segmentation / 2D detection tasks
+            write_dataset_gt_coco(t.out, t.split)
     return [t.out for t in targets]
 
 

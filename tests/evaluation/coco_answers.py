@@ -91,7 +91,7 @@ def _results(ds, kept: set[tuple[int, int]] | None, out: Path) -> list[Path]:
 
 
 def _check_own_gt(ds) -> None:
-    from bopbench.datasets.coco_gt import build_scene_gt_coco, target_image_ids, _mask_files
+    from bopbench.datasets.coco_gt import build_scene_gt_coco, target_image_ids, mask_files
 
     for s in ds.scene_ids:
         for bt, name in (("amodal", "scene_gt_coco.json"), ("modal", "scene_gt_coco_modal.json")):
@@ -99,7 +99,7 @@ def _check_own_gt(ds) -> None:
             if not path.is_file():
                 continue
             tk = json.loads(path.read_text())
-            ours = build_scene_gt_coco(ds, s, target_image_ids(ds, s), _mask_files(ds), bt)
+            ours = build_scene_gt_coco(ds, s, target_image_ids(ds, s), mask_files(ds), bt)
             if tk["annotations"] != ours["annotations"] or tk["categories"] != [
                     {k: c[k] for k in ("id", "name", "supercategory")} for c in ours["categories"]]:
                 raise SystemExit(f"{path}: bopbench's GT built from the masks differs from the toolkit's")

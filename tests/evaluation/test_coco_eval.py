@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from bopbench.core.rle import mask_to_rle, rle_encode_string
-from bopbench.datasets.coco_gt import build_scene_gt_coco, gt_source, scene_gt_coco
+from bopbench.datasets.coco_gt import build_scene_gt_coco, gt_source, mask_files, scene_gt_coco, target_image_ids
 from bopbench.evaluation.coco_eval import SCORE_KEYS, coco_stats, evaluate_coco
 from bopbench.pipelines.cli import main
 
@@ -50,8 +50,9 @@ class TestForkIgnore:
 class TestGroundTruth:
     def test_built_from_the_masks(self, tiny_ds):
         sid = tiny_ds.scene_ids[0]
-        gt = scene_gt_coco(tiny_ds, sid)
-        assert gt_source(tiny_ds, sid) == "mask_visib"
+        gt = build_scene_gt_coco(tiny_ds, sid, target_image_ids(tiny_ds, sid), mask_files(tiny_ds))
+        assert gt_source(tiny_ds, sid) == "shipped"  # `bopbench synth` writes it, from the same masks
+        assert scene_gt_coco(tiny_ds, sid) == json.loads(json.dumps(gt))
         im_ids = [im["id"] for im in gt["images"]]
         assert im_ids == list(dict.fromkeys(t.im_id for t in tiny_ds.targets_bop19() if t.scene_id == sid))
         assert [c["id"] for c in gt["categories"]] == tiny_ds.obj_ids
@@ -167,3 +168,19 @@ class TestScores:
         text = (tmp_path / "tight_synth-test" / "scores_bop22_coco_bbox_modal.json").read_text()
         assert json.loads(text) == {k: res[k] for k in SCORE_KEYS + ("average_time_per_image",)}
         assert text.startswith('{\n  "AP": ') and not text.endswith("\n")
+
+
+def test_rendered_masks_match_the_generators(tiny_ds):
+    """The masks computed from GT poses and depth (calc_gt_masks.py's way) against the generator's own:
+    the full masks are the same renders; the visible ones differ only where depth noise exceeds δ."""
+    from bopbench.datasets.gt_masks import rendered_masks
+
+    masks = rendered_masks(tiny_ds)
+    sid = tiny_ds.scene_ids[0]
+    ious = []
+    for im_id in tiny_ds.image_ids(sid):
+        for inst, (full, visib) in enumerate(masks(sid, im_id)):
+            assert np.array_equal(full, tiny_ds.mask(sid, im_id, inst))
+            ref = tiny_ds.mask_visib(sid, im_id, inst)
+            ious.append((visib & ref).sum() / (visib | ref).sum())
+    assert min(ious) > 0.75 and np.mean(ious) > 0.95

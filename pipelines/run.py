@@ -191,14 +191,19 @@ def every_ensemble(segmenters: tuple[str, ...], all_ensembles: bool = False) -> 
     return [c for size in range(1, k + 1) for c in itertools.combinations(names, size)], None
 
 
-def find_detections(ds, segmenter: str, explicit: dict[str, Path]) -> Path:
+def find_detections(ds, segmenter: str, explicit: dict[str, Path], cache_dir: Path | str | None = None) -> Path:
     """The default-detections file of ``segmenter`` for ``ds`` (explicit paths win; several
-    matching files are an error listing them, see ``BopDataset.default_detections``)."""
+    matching files are an error listing them, see ``BopDataset.default_detections``). The reserved
+    name ``gt`` is the GT oracle (:mod:`bopbench.datasets.oracle`), written under ``cache_dir``."""
     if segmenter in explicit:
         p = Path(explicit[segmenter])
         if not p.is_file():
             raise DataError(f"--detections {segmenter}={p}: file not found")
         return p
+    from bopbench.datasets.oracle import ORACLE_SEGMENTER, oracle_detections_file
+
+    if segmenter == ORACLE_SEGMENTER and cache_dir is not None:
+        return oracle_detections_file(ds, cache_dir)
     try:
         return ds.default_detections(segmenter)
     except DataError as first:
@@ -409,7 +414,7 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     ctx = NodeContext(str(Path(opts.bop_root).resolve()), ds.name, ds.split, str(Path(opts.cache_dir).resolve()),
                       cfg, opts.stages, models=opts.models)
     segmenters = sorted({s for e in opts.ensembles for s in e})
-    det_paths = {s: find_detections(ds, s, opts.detections) for s in segmenters}
+    det_paths = {s: find_detections(ds, s, opts.detections, opts.cache_dir) for s in segmenters}
     metas: dict[str, dict] = {}
     wall: dict[str, float] = {}
 

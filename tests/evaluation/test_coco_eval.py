@@ -184,3 +184,25 @@ def test_rendered_masks_match_the_generators(tiny_ds):
             ref = tiny_ds.mask_visib(sid, im_id, inst)
             ious.append((visib & ref).sum() / (visib | ref).sum())
     assert min(ious) > 0.75 and np.mean(ious) > 0.95
+
+
+class TestOracle:
+    def test_one_detection_per_visible_instance_scoring_one(self, tiny_ds, tmp_path):
+        from bopbench.datasets.detections import read_detections
+        from bopbench.datasets.oracle import oracle_detections_file
+        from bopbench.pipelines.run import find_detections
+
+        path = find_detections(tiny_ds, "gt", {}, tmp_path)
+        assert path == oracle_detections_file(tiny_ds, tmp_path) and path.name.startswith("gt_synth-test_")
+        dets = read_detections(path)
+        n_visible = sum(i.px_count_visib > 0 for t in {(t.scene_id, t.im_id) for t in tiny_ds.targets_bop19()}
+                        for i in tiny_ds.gt_info(*t))
+        assert len(dets) == n_visible and {d.score for d in dets} == {1.0} and {d.time for d in dets} == {0.0}
+        res = evaluate_coco(tiny_ds, path, "segmentation")
+        assert res["AP"] == pytest.approx(1.0) and res["AR100"] == 1.0
+
+    def test_an_explicit_file_wins(self, tiny_ds, tmp_path):
+        from bopbench.pipelines.run import find_detections
+
+        own = _write(tmp_path, [_det()], "gt_synth-test.json")
+        assert find_detections(tiny_ds, "gt", {"gt": own}, tmp_path) == own

@@ -22,7 +22,9 @@ what matters here in two ways, and both are met by how the inputs are given to P
 its ``COCO()`` takes a dict (here the dict is set as the object's ``dataset`` and indexed), and its
 ``COCOeval`` keeps a GT annotation's own ``ignore`` flag (BOP: visible fraction < 0.1) where PyPI's
 replaces it by ``iscrowd``: :class:`ToolkitCOCOeval` puts the annotation's flag back after PyPI's
-preparation step.
+preparation step. The toolkit's environment pins numpy < 2, whose mean sums in another order than
+numpy 2's: COCOeval's summary runs with numpy 1.x's summation (:func:`np1_mean`), so the scores
+are the toolkit's to the last bit.
 
 Where the toolkit gives no number bopbench gives COCOeval's: a file with no detection on a target
 image (the toolkit refuses an empty file, and writes -1.0 for a file whose detections all fall
@@ -72,6 +74,50 @@ def _toolkit_cocoeval():
                     g["ignore"], g["iscrowd"] = flags[g["id"]]
 
     return ToolkitCOCOeval
+
+
+# numpy 1.x sums a contiguous float64 array in chunks of its buffer size, each chunk pairwise in blocks
+# of 128 with 8 running sums; numpy 2 orders the additions otherwise (the last bit of a mean differs)
+_NP1_BUFSIZE = 8192
+_NP1_BLOCK = 128
+
+
+def _np1_pairwise_sum(a: np.ndarray) -> float:
+    n = len(a)
+    if n < 8:
+        return float(np.cumsum(a)[-1]) if n else 0.0
+    if n <= _NP1_BLOCK:
+        m = n - n % 8
+        r = np.cumsum(a[:m].reshape(-1, 8), axis=0)[-1]  # cumsum: strictly left to right
+        res = ((r[0] + r[1]) + (r[2] + r[3])) + ((r[4] + r[5]) + (r[6] + r[7]))
+        for x in a[m:]:
+            res += x
+        return float(res)
+    n2 = n // 2
+    n2 -= n2 % 8
+    return _np1_pairwise_sum(a[:n2]) + _np1_pairwise_sum(a[n2:])
+
+
+def np1_mean(a) -> float:
+    """``np.mean`` of a 1-D float64 array as numpy 1.x computes it, bit for bit (the toolkit's
+    environment pins numpy < 2; COCOeval's summary is a mean of its precision / recall arrays)."""
+    a = np.ascontiguousarray(a, dtype=np.float64).ravel()
+    if not len(a):
+        return float(np.mean(a))
+    total = 0.0
+    for k in range(0, len(a), _NP1_BUFSIZE):
+        total += _np1_pairwise_sum(a[k:k + _NP1_BUFSIZE])
+    return total / len(a)
+
+
+class _Numpy1Means:
+    """The ``numpy`` module as pycocotools' cocoeval sees it while it summarizes: :func:`np1_mean` as
+    its mean, everything else numpy's own."""
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    mean = staticmethod(np1_mean)
 
 
 def _coco(dataset: dict):
@@ -182,8 +228,18 @@ def coco_stats(gt: dict, results: list[dict], ann_type: str) -> dict[str, float]
         ev.params.imgIds = sorted(coco_gt.getImgIds())
         ev.evaluate()
         ev.accumulate()
-        ev.summarize()
+        _summarize(ev)
     return {k: float(v) for k, v in zip(SCORE_KEYS, ev.stats)}
+
+
+def _summarize(ev) -> None:
+    """``ev.summarize()`` with numpy 1.x's means (see :class:`_Numpy1Means`)."""
+    from unittest import mock
+
+    import pycocotools.cocoeval as cocoeval
+
+    with mock.patch.object(cocoeval, "np", _Numpy1Means()):
+        ev.summarize()
 
 
 def evaluate_coco(ds, detections: Path | str, task: str = "segmentation", bbox_type: str = "amodal",

@@ -206,3 +206,17 @@ class TestOracle:
 
         own = _write(tmp_path, [_det()], "gt_synth-test.json")
         assert find_detections(tiny_ds, "gt", {"gt": own}, tmp_path) == own
+
+
+# np.mean of these arrays under numpy 1.26.4 (the toolkit's environment pins numpy < 2): recorded there
+# because numpy 2 sums in another order (the two last cases differ in the last bit under numpy 2.4)
+NUMPY1_MEANS = [(0, 5, 0.3398623934921321), (1, 100, 0.06596538145229669), (2, 129, 0.12329937148289752),
+                (3, 9090, 0.43000460215783987), (4, 20000, 0.414902279304486), (5, 65537, 0.3464080622300298)]
+
+
+@pytest.mark.parametrize("seed, n, mean", NUMPY1_MEANS)
+def test_means_as_numpy1_sums(seed, n, mean):
+    from bopbench.evaluation.coco_eval import np1_mean
+
+    a = np.random.default_rng(seed).random(n) * np.random.default_rng(seed + 10).random()
+    assert np1_mean(a) == mean

@@ -18,6 +18,9 @@ object of the dataset. Ids are the scene's (``image_id`` = ``im_id``), as in the
 """
 from __future__ import annotations
 
+import hashlib
+import json
+import os
 from pathlib import Path
 from typing import Callable
 
@@ -157,3 +160,40 @@ def write_dataset_gt_coco(ds_path: Path, split: str) -> list[Path]:
 
     ds = BopDataset(Path(ds_path).parent, Path(ds_path).name, split)
     return [write_scene_gt_coco(ds, s) for s in ds.scene_ids]
+
+
+def gt_digest(ds) -> str:
+    """Digest of what the oracle's masks come from: targets, per scene its GT files and camera file,
+    its shipped COCO GT or the names and sizes of its mask files."""
+    h = hashlib.sha256(ds.targets_file("localization").read_bytes())
+    for s in sorted({t.scene_id for t in ds.targets_bop19()}):
+        src = gt_source(ds, s)
+        h.update(src.encode())
+        files = [ds.gt_file(s), ds.gt_info_file(s)]
+        files += [gt_coco_file(ds, s)] if src == "shipped" else []
+        for p in files:
+            h.update(p.read_bytes())
+        if src == "mask_visib":
+            for p in sorted((ds.scene_path(s) / "mask_visib").iterdir()):
+                h.update(f"{p.name}:{p.stat().st_size}".encode())
+    return h.hexdigest()[:16]
+
+
+GT_CACHE_DIR = "gt-coco"
+
+
+def targets_gt_coco(ds, cache_dir: Path | str | None = None) -> dict[int, dict]:
+    """``{scene_id: COCO GT dict}`` of the BOP19 target images of every scene holding a target. With a
+    ``cache_dir`` the dicts are kept there (``gt-coco/<dataset>-<split>_<gt_digest>.json``): masks
+    computed from the GT poses are rendered once."""
+    scenes = sorted({t.scene_id for t in ds.targets_bop19()})
+    path = None if cache_dir is None else Path(cache_dir) / GT_CACHE_DIR / f"{ds.name}-{ds.split}_{gt_digest(ds)}.json"
+    if path is not None and path.is_file():
+        return {int(k): v for k, v in read_json(path).items()}
+    out = {s: scene_gt_coco(ds, s, im_ids=target_image_ids(ds, s)) for s in scenes}
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.part")
+        tmp.write_text(json.dumps({str(k): v for k, v in out.items()}), encoding="utf-8")
+        os.replace(tmp, path)
+    return out

@@ -13,7 +13,6 @@ content-addressed keys follow the GT).
 """
 from __future__ import annotations
 
-import hashlib
 import os
 from pathlib import Path
 
@@ -25,16 +24,15 @@ ORACLE_SEGMENTER = "gt"
 ORACLE_DIR = "oracle-detections"
 
 
-def oracle_detections(ds) -> list[Detection]:
+def oracle_detections(ds, cache_dir: Path | str | None = None) -> list[Detection]:
     """The oracle's detections on the BOP19 target images of ``ds`` (scene order, then GT order)."""
-    from bopbench.datasets.coco_gt import scene_gt_coco, target_image_ids
+    from bopbench.datasets.coco_gt import targets_gt_coco
 
     reason = ds.no_gt_reason()
     if reason is not None:
         raise DataError(f"segmenter '{ORACLE_SEGMENTER}' (the GT oracle) needs the test GT: {reason}")
     out = []
-    for scene_id in sorted({t.scene_id for t in ds.targets_bop19()}):
-        gt = scene_gt_coco(ds, scene_id, im_ids=target_image_ids(ds, scene_id))
+    for scene_id, gt in sorted(targets_gt_coco(ds, cache_dir).items()):
         for a in gt["annotations"]:
             seg = a["segmentation"]
             out.append(Detection(scene_id=int(scene_id), image_id=int(a["image_id"]), category_id=int(a["category_id"]),
@@ -42,32 +40,14 @@ def oracle_detections(ds) -> list[Detection]:
     return out
 
 
-def _gt_digest(ds) -> str:
-    """Digest of what the oracle's masks come from: targets, per scene its GT files and camera file,
-    its shipped COCO GT or the names and sizes of its mask files."""
-    from bopbench.datasets.coco_gt import gt_coco_file, gt_source
-
-    h = hashlib.sha256(ds.targets_file("localization").read_bytes())
-    for s in sorted({t.scene_id for t in ds.targets_bop19()}):
-        src = gt_source(ds, s)
-        h.update(src.encode())
-        files = [ds.gt_file(s), ds.gt_info_file(s)]
-        files += [gt_coco_file(ds, s)] if src == "shipped" else []
-        for p in files:
-            h.update(p.read_bytes())
-        if src == "mask_visib":
-            for p in sorted((ds.scene_path(s) / "mask_visib").iterdir()):
-                h.update(f"{p.name}:{p.stat().st_size}".encode())
-    return h.hexdigest()[:16]
-
-
 def oracle_detections_file(ds, cache_dir: Path | str) -> Path:
     """The oracle's default-detections file of ``ds`` under ``cache_dir`` (written on first use)."""
+    from bopbench.datasets.coco_gt import gt_digest
     from bopbench.datasets.detections import write_detections
 
-    path = Path(cache_dir) / ORACLE_DIR / f"{ds.layout.detection_prefix(ORACLE_SEGMENTER)}_{_gt_digest(ds)}.json"
+    path = Path(cache_dir) / ORACLE_DIR / f"{ds.layout.detection_prefix(ORACLE_SEGMENTER)}_{gt_digest(ds)}.json"
     if not path.is_file():
         tmp = path.with_name(path.name + f".{os.getpid()}.part")
-        write_detections(tmp, oracle_detections(ds))
+        write_detections(tmp, oracle_detections(ds, cache_dir))
         os.replace(tmp, path)
     return path

@@ -211,8 +211,8 @@ def _binary_rles(results: list[dict], gt: dict) -> None:
             r["segmentation"] = mask_utils.frPyObjects(r["segmentation"], h, w)
 
 
-def coco_stats(gt: dict, results: list[dict], ann_type: str) -> dict[str, float]:
-    """COCOeval's 12 stats of merged inputs (:func:`merged_inputs`), keyed by :data:`SCORE_KEYS`.
+def accumulated_cocoeval(gt: dict, results: list[dict], ann_type: str):
+    """The COCOeval of merged inputs (:func:`merged_inputs`), evaluated and accumulated.
 
     With no result, COCOeval runs on an empty detection set. pycocotools' printing is swallowed.
     """
@@ -228,6 +228,13 @@ def coco_stats(gt: dict, results: list[dict], ann_type: str) -> dict[str, float]
         ev.params.imgIds = sorted(coco_gt.getImgIds())
         ev.evaluate()
         ev.accumulate()
+    return ev
+
+
+def coco_stats(gt: dict, results: list[dict], ann_type: str) -> dict[str, float]:
+    """COCOeval's 12 stats of merged inputs (:func:`merged_inputs`), keyed by :data:`SCORE_KEYS`."""
+    ev = accumulated_cocoeval(gt, results, ann_type)
+    with contextlib.redirect_stdout(io.StringIO()):
         _summarize(ev)
     return {k: float(v) for k, v in zip(SCORE_KEYS, ev.stats)}
 

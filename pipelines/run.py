@@ -453,9 +453,11 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     no_gt = ds.no_gt_reason() if opts.evaluate else None
     results = []
     ran = _Ran(opts, ds, cache, images, len(all_images), ing_keys, q_keys, cands.seg_times, metas, wall, label_cfg)
+    gt_coco: dict = {}
     for ens in opts.ensembles:
         r = _collect(ran, ens, img_keys[ens], evaluate=opts.evaluate and no_gt is None)
         results.append(r)
+        _score_masks(r, {im: cands.lists[cands.keys[ens][im]] for im in images}, ds, opts, gt_coco)
         if tracker:  # a tracking failure is recorded; the CSVs and JSONs are on disk already
             from bopbench.pipelines.tracking import child_artifacts
 
@@ -467,6 +469,20 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
                             **{f"wall_seconds_{k}": v for k, v in wall.items()}})
         run.parent_run_id, run.tracking_error = tracker.parent_run_id, tracker.error
     return run
+
+
+def _score_masks(r: EnsembleResult, cands_by_image: dict, ds, opts: RunOptions, gt_coco: dict) -> None:
+    """An evaluated ensemble's masks scored as well (BOP22 segmentation AP, :mod:`.mask_scores`); the
+    scenes' COCO GT is made once per run (``gt_coco`` holds it) and cached beside the nodes."""
+    if r.evaluation is None:
+        return
+    from bopbench.datasets.coco_gt import targets_gt_coco
+    from bopbench.evaluation.coco_masks import SEG_BOOTSTRAP
+    from bopbench.pipelines.mask_scores import score_masks_into
+
+    if "gt" not in gt_coco:
+        gt_coco["gt"] = targets_gt_coco(ds, opts.cache_dir)
+    score_masks_into(r, cands_by_image, gt_coco["gt"], SEG_BOOTSTRAP if opts.bootstrap else 0, opts.bootstrap_seed)
 
 
 def _child_run(opts, ds, ens, label_cfg) -> tuple[str, str, dict, dict]:
@@ -653,6 +669,8 @@ def results_table(run: RunResult) -> str:
     detection = any("AP" in r.metrics for r in run.results)
     cols = ["AP", "AP_MSSD", "AP_MSPD"] if detection else ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
     main = cols[0]
+    if any("segAP" in r.metrics for r in run.results):  # the masks' BOP22 segmentation AP
+        cols.append("segAP")
     head = f"{'ensemble':<28} {'images':>6} {'failed':>6} " + " ".join(f"{c:>8}" for c in cols) + \
            f" {main + ' 95% CI':>15} {'time/img':>9} {'p90':>7} {'max':>7} {'FPS':>7}"
     lines = [head, "-" * len(head)]

@@ -1,0 +1,48 @@
+"""Every run scores its masks: each ensemble's candidate masks as ingested (and, for a union, each
+segmenter's share of them), as the BOP22 segmentation task scores masks (:mod:`bopbench.evaluation.coco_masks`).
+
+Into the ensemble's ``evaluation.json`` (key ``"segmentation"``) and its tracked metrics: ``segAP``
+(with ``segAP_ci_low`` / ``_ci_high`` where the run draws intervals), ``boxAP``, ``segAP_obj_<id>``,
+and for a union ``segAP_<segmenter>``.
+"""
+from __future__ import annotations
+
+import json
+
+
+def segmentation_metrics(seg: dict) -> dict[str, float]:
+    """The tracked metrics of an evaluation's ``"segmentation"`` entry."""
+    out = {k: float(seg[k]) for k in ("segAP", "segAP_ci_low", "segAP_ci_high", "boxAP") if seg.get(k) is not None}
+    out.update({f"segAP_obj_{o}": float(v["segAP"]) for o, v in seg.get("per_object", {}).items()})
+    out.update({f"segAP_{s}": float(v["segAP"]) for s, v in seg.get("per_segmenter", {}).items()})
+    return out
+
+
+def ensemble_mask_scores(ensemble: tuple[str, ...], cands_by_image: dict, gt_by_scene: dict, n_boot: int,
+                         seed: int) -> dict:
+    """The ``"segmentation"`` entry of one ensemble: its union's scores, and per segmenter of a union."""
+    from bopbench.evaluation.coco_masks import candidate_results, mask_scores
+
+    images = list(cands_by_image)
+    seg = mask_scores(gt_by_scene, images, candidate_results(cands_by_image), n_boot=n_boot, seed=seed)
+    if len(ensemble) > 1:
+        seg["per_segmenter"] = {
+            s: mask_scores(gt_by_scene, images, candidate_results(
+                {im: tuple(c for c in cs if c.segmenter == s) for im, cs in cands_by_image.items()}), n_boot=0)
+            for s in ensemble}
+    return seg
+
+
+def score_masks_into(res, cands_by_image: dict, gt_by_scene: dict, n_boot: int, seed: int) -> None:
+    """Add the mask scores to an evaluated :class:`~bopbench.pipelines.run.EnsembleResult` (its
+    evaluation.json rewritten, its metrics updated); a failure is recorded in ``res.errors``."""
+    from bopbench.core.digest import json_safe
+
+    try:
+        seg = json_safe(ensemble_mask_scores(res.ensemble, cands_by_image, gt_by_scene, n_boot, seed))
+    except Exception as exc:  # the poses' evaluation is on disk: report, do not lose it
+        res.errors.append(f"mask scoring failed: {type(exc).__name__}: {exc}")
+        return
+    res.evaluation["segmentation"] = seg
+    (res.out_dir / "evaluation.json").write_text(json.dumps(res.evaluation, indent=2))
+    res.metrics.update(segmentation_metrics(seg))

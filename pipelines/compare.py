@@ -53,6 +53,17 @@ class ResolvedRun:
     source: str
     matches: Bop19Matches | Bop24Matches
     note: str = ""  # set when the comparison restricted the metrics
+    seg: dict | None = None  # its masks' segAP (and interval), where the run scored them
+
+
+SEG_KEYS = ("segAP", "segAP_ci_low", "segAP_ci_high")
+
+
+def _seg_of_folder(p: Path) -> dict | None:
+    """The mask scores in ``p/evaluation.json`` (``bopbench run`` writes them), None without."""
+    f = p / "evaluation.json"
+    seg = json.loads(f.read_text()).get("segmentation") if f.is_file() else None
+    return {k: seg[k] for k in SEG_KEYS if k in seg} if seg else None
 
 
 def _evaluate_csv(csv: Path, src: CompareSources, dataset_root: Path | None, dataset: str | None) -> Bop19Matches | Bop24Matches:
@@ -85,7 +96,7 @@ def _from_path(p: Path, src: CompareSources) -> ResolvedRun:
         return ResolvedRun(p.stem, str(p), _evaluate_csv(p, src, None, None))
     if p.is_dir():
         if (p / MATCHES_FILE).is_file():
-            return ResolvedRun(p.name, str(p / MATCHES_FILE), load_matches(p / MATCHES_FILE))
+            return ResolvedRun(p.name, str(p / MATCHES_FILE), load_matches(p / MATCHES_FILE), seg=_seg_of_folder(p))
         csvs = sorted(p.glob("*.csv"))
         if len(csvs) == 1:
             return ResolvedRun(p.name, str(csvs[0]), _evaluate_csv(csvs[0], src, None, None))
@@ -130,7 +141,8 @@ def _from_mlflow(spec: str, src: CompareSources, tmp: Path) -> ResolvedRun:
     names = {a.path for a in client.list_artifacts(rid, "eval")}
     if MATCHES_ARTIFACT in names:
         local = client.download_artifacts(rid, MATCHES_ARTIFACT, str(tmp))
-        return ResolvedRun(label, f"run {rid[:12]}", load_matches(Path(local)))
+        seg = {k: run.data.metrics[k] for k in SEG_KEYS if k in run.data.metrics} or None
+        return ResolvedRun(label, f"run {rid[:12]}", load_matches(Path(local)), seg=seg)
     csvs = sorted(a.path for a in client.list_artifacts(rid, "results") if a.path.endswith(".csv"))
     if not csvs:
         raise DataError(f"run {rid}: no {MATCHES_ARTIFACT} and no results CSV artifact to evaluate")
@@ -190,6 +202,10 @@ def format_comparison(a: ResolvedRun, b: ResolvedRun, diffs: list[PairedDifferen
                      f"{d.flip_fraction:10.3f}")
     lines.append("* the interval excludes 0. sign flips: fraction of resamples where A - B does not have the "
                  "observed sign.")
+    if a.seg and b.seg:  # the masks' BOP22 segmentation AP, each run's own interval (not paired)
+        iv = lambda g: f"[{g['segAP_ci_low']:.4f}, {g['segAP_ci_high']:.4f}]" if "segAP_ci_low" in g else ""  # noqa: E731
+        lines.append(f"{'segAP':<11} {a.seg['segAP']:7.4f} {b.seg['segAP']:7.4f} {a.seg['segAP'] - b.seg['segAP']:+8.4f}"
+                     f"  (masks; intervals per run, not paired: A {iv(a.seg)} B {iv(b.seg)})")
     return "\n".join(lines)
 
 
@@ -197,4 +213,5 @@ def comparison_json(a: ResolvedRun, b: ResolvedRun, diffs: list[PairedDifference
     return json.dumps({"a": {"label": a.label, "source": a.source}, "b": {"label": b.label, "source": b.source},
                        "dataset": a.matches.dataset, "task": a.matches.task,
                        "metrics": list(a.matches.metrics), "note": a.note,
-                       "differences": [d.as_dict() for d in diffs]}, indent=2)
+                       "differences": [d.as_dict() for d in diffs],
+                       "segAP": {"a": a.seg, "b": b.seg}}, indent=2)

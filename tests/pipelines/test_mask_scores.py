@@ -41,3 +41,15 @@ def test_tracked_and_tabled(real_ref):
     head, _, *rows = results_table(real_ref.run).splitlines()
     col = head.split().index("segAP")
     assert [float(r.split()[col]) for r in rows[:2]] == [round(_seg(by[lab])["segAP"], 3) for lab in ("tight", "tight+bloated")]
+
+
+def test_compare_shows_both_segap(real_ref, capsys):
+    from bopbench.pipelines.cli import main
+
+    by = {r.label: r for r in real_ref.run.results}
+    code = main(["compare", str(by["tight+bloated"].out_dir), str(by["tight"].out_dir), "--bootstrap", "20",
+                 "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["segAP"]["a"]["segAP"] == _seg(by["tight+bloated"])["segAP"]
+    assert out["segAP"]["b"]["segAP"] == _seg(by["tight"])["segAP"]

@@ -3,7 +3,9 @@ segmenter's share of them), as the BOP22 segmentation task scores masks (:mod:`b
 
 Into the ensemble's ``evaluation.json`` (key ``"segmentation"``) and its tracked metrics: ``segAP``
 (with ``segAP_ci_low`` / ``_ci_high`` where the run draws intervals), ``boxAP``, ``segAP_obj_<id>``,
-and for a union ``segAP_<segmenter>``.
+and for a union ``segAP_<segmenter>``; and where each ensemble loses its targets
+(:mod:`bopbench.evaluation.loss_classes`: key ``"loss_classes"``, metrics ``loss_share_<class>``,
+``loss_n_<class>``, ``mask_ceiling``).
 """
 from __future__ import annotations
 
@@ -33,16 +35,42 @@ def ensemble_mask_scores(ensemble: tuple[str, ...], cands_by_image: dict, gt_by_
     return seg
 
 
-def score_masks_into(res, cands_by_image: dict, gt_by_scene: dict, n_boot: int, seed: int) -> None:
-    """Add the mask scores to an evaluated :class:`~bopbench.pipelines.run.EnsembleResult` (its
-    evaluation.json rewritten, its metrics updated); a failure is recorded in ``res.errors``."""
+def loss_metrics(loss: dict) -> dict[str, float]:
+    """The tracked metrics of an evaluation's ``"loss_classes"`` entry (shares, counts, mask ceiling)."""
+    out = {f"loss_share_{k}": float(v) for k, v in loss["shares"].items()}
+    out.update({f"loss_n_{k}": float(v) for k, v in loss["counts"].items()})
+    out["mask_ceiling"] = float(loss["mask_ceiling"])
+    return out
+
+
+def _loss_classes(ds, res, cands_by_image: dict, gt_by_scene: dict) -> dict | None:
+    """The ensemble's loss classes (BOP19 localization with MSSD only), None otherwise."""
+    from bopbench.evaluation.image_matches import Bop19Matches, load_matches
+    from bopbench.evaluation.loss_classes import good_mask_counts, loss_classes
+    from bopbench.pipelines.run import MATCHES_FILE
+
+    path = res.out_dir / MATCHES_FILE
+    matches = load_matches(path) if path.is_file() else None
+    if not isinstance(matches, Bop19Matches) or "mssd" not in matches.tp:
+        return None
+    return loss_classes(matches, good_mask_counts(ds, gt_by_scene, cands_by_image, ds.targets_bop19()))
+
+
+def score_masks_into(ds, res, cands_by_image: dict, gt_by_scene: dict, n_boot: int, seed: int) -> None:
+    """Add the mask scores and the loss classes to an evaluated
+    :class:`~bopbench.pipelines.run.EnsembleResult` (its evaluation.json rewritten, its metrics
+    updated); a failure is recorded in ``res.errors``."""
     from bopbench.core.digest import json_safe
 
     try:
         seg = json_safe(ensemble_mask_scores(res.ensemble, cands_by_image, gt_by_scene, n_boot, seed))
+        loss = json_safe(_loss_classes(ds, res, cands_by_image, gt_by_scene))
     except Exception as exc:  # the poses' evaluation is on disk: report, do not lose it
         res.errors.append(f"mask scoring failed: {type(exc).__name__}: {exc}")
         return
     res.evaluation["segmentation"] = seg
-    (res.out_dir / "evaluation.json").write_text(json.dumps(res.evaluation, indent=2))
     res.metrics.update(segmentation_metrics(seg))
+    if loss is not None:
+        res.evaluation["loss_classes"] = loss
+        res.metrics.update(loss_metrics(loss))
+    (res.out_dir / "evaluation.json").write_text(json.dumps(res.evaluation, indent=2))

@@ -53,3 +53,14 @@ def test_compare_shows_both_segap(real_ref, capsys):
     assert code == 0
     assert out["segAP"]["a"]["segAP"] == _seg(by["tight+bloated"])["segAP"]
     assert out["segAP"]["b"]["segAP"] == _seg(by["tight"])["segAP"]
+
+
+def test_loss_classes_add_up_to_the_targets(real_ref):
+    from bopbench.evaluation.image_matches import load_matches
+
+    for r in real_ref.run.results:
+        loss = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
+        n = int(load_matches(r.out_dir / "matches.npz").n_targets.sum())
+        assert sum(loss["counts"].values()) == loss["n_targets"] == n
+        assert sum(sum(c.values()) for c in loss["per_object"].values()) == n
+        assert r.metrics["mask_ceiling"] == loss["mask_ceiling"] >= loss["shares"]["correct"]

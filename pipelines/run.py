@@ -35,6 +35,7 @@ from bopbench.pipelines import dag
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
 from bopbench.pipelines.nodes import NodeContext, StageSet
+from bopbench.pipelines.provenance import write_provenance
 from bopbench.pipelines.registry import REGISTRY, Registry
 from bopbench.pipelines.scheduling import Executor
 from bopbench.stages.config import MethodConfig
@@ -457,7 +458,9 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     for ens in opts.ensembles:
         r = _collect(ran, ens, img_keys[ens], evaluate=opts.evaluate and no_gt is None)
         results.append(r)
-        _score_masks(r, {im: cands.lists[cands.keys[ens][im]] for im in images}, ds, opts, gt_coco)
+        by_image = {im: cands.lists[cands.keys[ens][im]] for im in images}
+        r.metrics.update(write_provenance(r, cache, opts.stages, by_image))  # which segmenter gave each pose
+        _score_masks(r, by_image, ds, opts, gt_coco)
         if tracker:  # a tracking failure is recorded; the CSVs and JSONs are on disk already
             from bopbench.pipelines.tracking import child_artifacts
 

@@ -64,3 +64,40 @@ def test_loss_classes_add_up_to_the_targets(real_ref):
         assert sum(loss["counts"].values()) == loss["n_targets"] == n
         assert sum(sum(c.values()) for c in loss["per_object"].values()) == n
         assert r.metrics["mask_ceiling"] == loss["mask_ceiling"] >= loss["shares"]["correct"]
+
+
+def _rows(path):
+    return json.loads(path.read_text())
+
+
+def test_provenance_sidecar_names_a_segmenter_of_the_ensemble_per_row(real_ref):
+    from bopbench.datasets.results import read_results_csv
+    from bopbench.pipelines.provenance import provenance_path
+
+    for r in real_ref.run.results:
+        rows, est = _rows(provenance_path(r.csv_path)), read_results_csv(r.csv_path)
+        assert [(e["scene_id"], e["im_id"], e["obj_id"]) for e in rows] == [(e.scene_id, e.im_id, e.obj_id) for e in est]
+        assert {e["segmenter"] for e in rows} <= set(r.ensemble) and all(e["det_index"] >= 0 for e in rows)
+        shares = [r.metrics[f"pose_share_{s}"] for s in r.ensemble]
+        assert sum(shares) == pytest.approx(1.0)
+    alone = next(r for r in real_ref.run.results if r.label == "tight")
+    assert {e["segmenter"] for e in _rows(provenance_path(alone.csv_path))} == {"tight"}
+
+
+def test_provenance_stable_across_schedulers_and_cache_reruns(real_ref, tmp_path):
+    import dataclasses
+
+    from pipelines_helpers import copy_cache
+
+    from bopbench.pipelines.provenance import provenance_path
+    from bopbench.pipelines.run import run_benchmark
+
+    union = next(r for r in real_ref.run.results if r.label == "tight+bloated")
+    want = provenance_path(union.csv_path).read_bytes()
+    offline = ("ingestion", "query_caching", "candidates")  # the online nodes recomputed on the cluster
+    for name, kw, stages in (("rerun", {}, None), ("cluster", {"workers": 2}, offline)):
+        opts = dataclasses.replace(real_ref.opts, out_dir=tmp_path / name / "out", evaluate=False, track=False,
+                                   ensembles=[("tight", "bloated")],
+                                   cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / name / "cache", stages), **kw)
+        run = run_benchmark(opts)
+        assert provenance_path(run.results[0].csv_path).read_bytes() == want, name

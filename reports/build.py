@@ -8,6 +8,7 @@ Writes into ``out_dir``::
     figures/ensembles.png       ensemble comparison
     figures/stage_times.png     stage-time breakdown
     figures/recall.png          per-object recall heat map
+    figures/segmentation.png    mask AP vs pose AR, loss classes per ensemble (runs that scored masks)
     overlays/overlay_*.png      qualitative overlays of one run
 """
 from __future__ import annotations
@@ -193,6 +194,26 @@ def _recall_section(x: _ReportInputs) -> Section:
     return section
 
 
+def _segmentation_section(x: _ReportInputs) -> Section | None:
+    """The masks' AP against the poses' AR, and the loss classes per ensemble (runs that scored their masks)."""
+    from bopbench.reports import segmentation as seg_mod
+
+    points = seg_mod.segmentation_points(x.runs)
+    if not points:
+        return None
+    seg_mod.segmentation_png(points, x.fig_dir / "segmentation.png")
+    section = Section(
+        "segmentation", "Segmentation: mask AP and what it costs the poses",
+        "Left: each run's mask AP (BOP22 segmentation AP of its ensemble's masks as ingested) against its pose "
+        "AR, both with their 95% bootstrap intervals over the images. Right: the share of the BOP19 targets "
+        "posed correctly (MSSD &lt; 0.2·diameter), lost to a wrong pose from a good mask (IoU ≥ 0.5), or "
+        "lost for want of a good mask; correct + wrong pose is the mask ceiling.",
+        figure_html(seg_mod.segmentation_figure(points), "fig-segmentation"), "figures/segmentation.png")
+    x.data["segmentation"] = [{"label": p.label, "segAP": p.seg_ap, "AR": p.ar, "shares": p.shares,
+                               "mask_ceiling": p.mask_ceiling} for p in points]
+    return section
+
+
 def _overlays_section(x: _ReportInputs) -> Section:
     """Qualitative overlays of one run."""
     data = x.data
@@ -216,8 +237,8 @@ def _runs_section(x: _ReportInputs) -> Section:
                    _runs_html(x.runs, x.stages))
 
 
-_SECTIONS = (_scatter_section, _tables_section, _ensembles_section, _ablations_section, _stages_section,
-             _recall_section, _overlays_section, _runs_section)
+_SECTIONS = (_scatter_section, _tables_section, _ensembles_section, _segmentation_section, _ablations_section,
+             _stages_section, _recall_section, _overlays_section, _runs_section)
 """The report's sections, in page order (each returns its Section, or None to leave it out)."""
 
 

@@ -11,6 +11,7 @@ Sub-commands::
                  [--cache DIR] [--allow-failures] [--detections name=path ...]
     bopbench eval --bop-root ROOT [--dataset NAME] --results FILE.csv|DIR ... [--metrics vsd,mssd,mspd]
                   [--task ...] [--targets-filename F] [--eval-path DIR] [--workers N] [--json]
+    bopbench eval --task segmentation|detection2d [--bbox-type amodal|modal] --results DETECTIONS.json|DIR ...
     bopbench bench [--dataset synth|NAME] [--bop-root DIR] [--synth-root DIR] [--segmentation a,b]
                    (without --segmentation on NAME: every segmenter with a detections file for it)
     bopbench cache info|verify|clear [--cache DIR] [--fix]

@@ -35,6 +35,7 @@ from bopbench.pipelines import dag, interrupts
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
 from bopbench.pipelines.nodes import NodeContext, StageSet
+from bopbench.pipelines.provenance import write_provenance
 from bopbench.pipelines.registry import REGISTRY, Registry
 from bopbench.pipelines.scheduling import Executor
 from bopbench.stages.config import MethodConfig
@@ -189,14 +190,19 @@ def every_ensemble(segmenters: tuple[str, ...], all_ensembles: bool = False) -> 
     return [c for size in range(1, k + 1) for c in itertools.combinations(names, size)], None
 
 
-def find_detections(ds, segmenter: str, explicit: dict[str, Path]) -> Path:
+def find_detections(ds, segmenter: str, explicit: dict[str, Path], cache_dir: Path | str | None = None) -> Path:
     """The default-detections file of ``segmenter`` for ``ds`` (explicit paths win; several
-    matching files are an error listing them, see ``BopDataset.default_detections``)."""
+    matching files are an error listing them, see ``BopDataset.default_detections``). The reserved
+    name ``gt`` is the GT oracle (:mod:`bopbench.datasets.oracle`), written under ``cache_dir``."""
     if segmenter in explicit:
         p = Path(explicit[segmenter])
         if not p.is_file():
             raise DataError(f"--detections {segmenter}={p}: file not found")
         return p
+    from bopbench.datasets.oracle import ORACLE_SEGMENTER, oracle_detections_file
+
+    if segmenter == ORACLE_SEGMENTER and cache_dir is not None:
+        return oracle_detections_file(ds, cache_dir)
     try:
         return ds.default_detections(segmenter)
     except DataError as first:
@@ -407,7 +413,7 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     ctx = NodeContext(str(Path(opts.bop_root).resolve()), ds.name, ds.split, str(Path(opts.cache_dir).resolve()),
                       cfg, opts.stages, models=opts.models)
     segmenters = sorted({s for e in opts.ensembles for s in e})
-    det_paths = {s: find_detections(ds, s, opts.detections) for s in segmenters}
+    det_paths = {s: find_detections(ds, s, opts.detections, opts.cache_dir) for s in segmenters}
     metas: dict[str, dict] = {}
     wall: dict[str, float] = {}
 
@@ -446,9 +452,13 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     no_gt = ds.no_gt_reason() if opts.evaluate else None
     results = []
     ran = _Ran(opts, ds, cache, images, len(all_images), ing_keys, q_keys, cands.seg_times, metas, wall, label_cfg)
+    gt_coco: dict = {}
     for ens in opts.ensembles:
         r = _collect(ran, ens, img_keys[ens], evaluate=opts.evaluate and no_gt is None)
         results.append(r)
+        by_image = {im: cands.lists[cands.keys[ens][im]] for im in images}
+        r.metrics.update(write_provenance(r, cache, opts.stages, by_image))  # which segmenter gave each pose
+        _score_masks(r, by_image, ds, opts, gt_coco)
         if tracker:  # a tracking failure is recorded; the CSVs and JSONs are on disk already
             from bopbench.pipelines.tracking import child_artifacts
 
@@ -460,6 +470,20 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
                             **{f"wall_seconds_{k}": v for k, v in wall.items()}})
         run.parent_run_id, run.tracking_error = tracker.parent_run_id, tracker.error
     return run
+
+
+def _score_masks(r: EnsembleResult, cands_by_image: dict, ds, opts: RunOptions, gt_coco: dict) -> None:
+    """An evaluated ensemble's masks scored as well (BOP22 segmentation AP, :mod:`.mask_scores`); the
+    scenes' COCO GT is made once per run (``gt_coco`` holds it) and cached beside the nodes."""
+    if r.evaluation is None:
+        return
+    from bopbench.datasets.coco_gt import targets_gt_coco
+    from bopbench.evaluation.coco_masks import SEG_BOOTSTRAP
+    from bopbench.pipelines.mask_scores import score_masks_into
+
+    if "gt" not in gt_coco:
+        gt_coco["gt"] = targets_gt_coco(ds, opts.cache_dir)
+    score_masks_into(ds, r, cands_by_image, gt_coco["gt"], SEG_BOOTSTRAP if opts.bootstrap else 0, opts.bootstrap_seed)
 
 
 def _child_run(opts, ds, ens, label_cfg) -> tuple[str, str, dict, dict]:
@@ -648,6 +672,8 @@ def results_table(run: RunResult) -> str:
     detection = any("AP" in r.metrics for r in run.results)
     cols = ["AP", "AP_MSSD", "AP_MSPD"] if detection else ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
     main = cols[0]
+    if any("segAP" in r.metrics for r in run.results):  # the masks' BOP22 segmentation AP
+        cols.append("segAP")
     head = f"{'ensemble':<28} {'images':>6} {'failed':>6} " + " ".join(f"{c:>8}" for c in cols) + \
            f" {main + ' 95% CI':>15} {'time/img':>9} {'p90':>7} {'max':>7} {'FPS':>7}"
     lines = [head, "-" * len(head)]

@@ -1,0 +1,103 @@
+"""Every run scores its masks (pipelines/mask_scores.py): the BOP22 segmentation AP of each
+ensemble's ingested masks in evaluation.json, the tracked metrics and the table."""
+from __future__ import annotations
+
+import json
+
+import pytest
+from mlflow.tracking import MlflowClient
+
+from bopbench.pipelines.run import results_table
+
+
+def _seg(result):
+    return json.loads((result.out_dir / "evaluation.json").read_text())["segmentation"]
+
+
+def test_evaluation_json_holds_the_mask_scores(real_ref):
+    by = {r.label: r for r in real_ref.run.results}
+    alone, union = _seg(by["tight"]), _seg(by["tight+bloated"])
+    for seg in (alone, union):
+        assert 0.0 <= seg["segAP"] <= 1.0 and 0.0 <= seg["boxAP"] <= 1.0
+        assert seg["segAP_ci_low"] <= seg["segAP"] <= seg["segAP_ci_high"]
+    # a union's share of one segmenter = that segmenter's masks alone (the same candidates)
+    assert union["per_segmenter"]["tight"]["segAP"] == alone["segAP"]
+    assert union["per_segmenter"]["tight"]["per_object"] == alone["per_object"]
+    assert union["n_masks"] == sum(s["n_masks"] for s in union["per_segmenter"].values())
+    valid = [v["segAP"] for v in alone["per_object"].values() if v["segAP"] >= 0]
+    assert alone["segAP"] == pytest.approx(sum(valid) / len(valid))  # AP = mean of the objects' APs
+
+
+def test_tracked_and_tabled(real_ref):
+    c = MlflowClient(real_ref.uri)
+    by = {r.label: r for r in real_ref.run.results}
+    for r in real_ref.run.results:
+        m = c.get_run(r.run_id).data.metrics
+        seg = _seg(r)
+        assert m["segAP"] == pytest.approx(seg["segAP"]) and m["boxAP"] == pytest.approx(seg["boxAP"])
+        assert all(f"segAP_obj_{o}" in m for o in seg["per_object"])
+    assert c.get_run(by["tight+bloated"].run_id).data.metrics["segAP_bloated"] == pytest.approx(
+        _seg(by["tight+bloated"])["per_segmenter"]["bloated"]["segAP"])
+    head, _, *rows = results_table(real_ref.run).splitlines()
+    col = head.split().index("segAP")
+    assert [float(r.split()[col]) for r in rows[:2]] == [round(_seg(by[lab])["segAP"], 3) for lab in ("tight", "tight+bloated")]
+
+
+def test_compare_shows_both_segap(real_ref, capsys):
+    from bopbench.pipelines.cli import main
+
+    by = {r.label: r for r in real_ref.run.results}
+    code = main(["compare", str(by["tight+bloated"].out_dir), str(by["tight"].out_dir), "--bootstrap", "20",
+                 "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert code == 0
+    assert out["segAP"]["a"]["segAP"] == _seg(by["tight+bloated"])["segAP"]
+    assert out["segAP"]["b"]["segAP"] == _seg(by["tight"])["segAP"]
+
+
+def test_loss_classes_add_up_to_the_targets(real_ref):
+    from bopbench.evaluation.image_matches import load_matches
+
+    for r in real_ref.run.results:
+        loss = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
+        n = int(load_matches(r.out_dir / "matches.npz").n_targets.sum())
+        assert sum(loss["counts"].values()) == loss["n_targets"] == n
+        assert sum(sum(c.values()) for c in loss["per_object"].values()) == n
+        assert r.metrics["mask_ceiling"] == loss["mask_ceiling"] >= loss["shares"]["correct"]
+
+
+def _rows(path):
+    return json.loads(path.read_text())
+
+
+def test_provenance_sidecar_names_a_segmenter_of_the_ensemble_per_row(real_ref):
+    from bopbench.datasets.results import read_results_csv
+    from bopbench.pipelines.provenance import provenance_path
+
+    for r in real_ref.run.results:
+        rows, est = _rows(provenance_path(r.csv_path)), read_results_csv(r.csv_path)
+        assert [(e["scene_id"], e["im_id"], e["obj_id"]) for e in rows] == [(e.scene_id, e.im_id, e.obj_id) for e in est]
+        assert {e["segmenter"] for e in rows} <= set(r.ensemble) and all(e["det_index"] >= 0 for e in rows)
+        shares = [r.metrics[f"pose_share_{s}"] for s in r.ensemble]
+        assert sum(shares) == pytest.approx(1.0)
+    alone = next(r for r in real_ref.run.results if r.label == "tight")
+    assert {e["segmenter"] for e in _rows(provenance_path(alone.csv_path))} == {"tight"}
+
+
+def test_provenance_stable_across_schedulers_and_cache_reruns(real_ref, tmp_path):
+    import dataclasses
+
+    from pipelines_helpers import copy_cache
+
+    from bopbench.pipelines.provenance import provenance_path
+    from bopbench.pipelines.run import run_benchmark
+
+    union = next(r for r in real_ref.run.results if r.label == "tight+bloated")
+    want = provenance_path(union.csv_path).read_bytes()
+    offline = ("ingestion", "query_caching", "candidates")  # the online nodes recomputed on the cluster
+    for name, kw, stages in (("rerun", {}, None), ("cluster", {"workers": 2}, offline)):
+        opts = dataclasses.replace(real_ref.opts, out_dir=tmp_path / name / "out", evaluate=False, track=False,
+                                   ensembles=[("tight", "bloated")],
+                                   cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / name / "cache", stages), **kw)
+        run = run_benchmark(opts)
+        assert provenance_path(run.results[0].csv_path).read_bytes() == want, name

@@ -143,15 +143,20 @@ def _ensembles_section(x: _ReportInputs) -> Section:
 
 
 def _ablations_section(x: _ReportInputs) -> Section | None:
-    """The paper's ablations side by side (when a bench ran them: ``bopbench bench --suite ablations``)."""
-    abl = abl_mod.ablation_tables(x.runs)
-    if not abl:
+    """The paper's ablations side by side, and our deviations from the paper reverted one at a time (when a bench
+    ran them: ``bopbench bench --suite ablations`` / ``--suite deviations``)."""
+    if not (abl_mod.ablation_tables(x.runs) or abl_mod.deviation_tables(x.runs)):
         return None
+    with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:  # for the paired intervals
+        matches = download_matches(x.tracking_uri, latest_per_key(x.runs), tmp)
+    abl = abl_mod.ablation_tables(x.runs, matches) + abl_mod.deviation_tables(x.runs, matches)
     section = Section(
         "ablations", "The paper's ablations",
-        "FreeZeV2's Tables 4–5 reproduced: one row per config, what it changes, our score with its 95% "
-        "bootstrap interval and time per image, the paper's mean AR beside it, and whether our change "
-        "against the reference config points the same way as the paper's.", abl_mod.ablations_html(abl))
+        "FreeZeV2's Tables 4–5 reproduced, and our deviations from the paper reverted one at a time: one row "
+        "per config, what it changes, our score with its 95% bootstrap interval and time per image, our change "
+        "against the reference with its paired 95% interval, the paper's mean AR beside it, and a verdict from "
+        "the paired interval (agrees / opposite / within noise; for a deviation: helps / hurts / within noise).",
+        abl_mod.ablations_html(abl))
     x.data["ablations"] = abl_mod.ablations_data(abl)
     return section
 

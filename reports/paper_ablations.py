@@ -7,9 +7,10 @@ Table 4 ("Ablation on pose scoring and matching configuration in 6D localization
 label ``tab:num_masks``). BOP19 AR in percent on LM-O, T-LESS, TUD-L, IC-BIN and YCB-V with CNOS
 masks, their mean, and (Table 5 only) the mean seconds per image.
 
-Each row names the config fields it changes relative to FreeZeV2 (``fields``, dotted keys of
-``bopbench.pipelines`` configs): the preset ``preset`` of ``pipelines/presets/`` changes exactly
-those (tests/pipelines/test_ablations.py asserts it). Row 1 of Table 4 scores RANSAC by inlier
+Each row names the config fields it changes relative to the tables' "ours" row (``fields``, dotted keys
+of ``bopbench.pipelines`` configs): the preset ``preset`` of ``pipelines/presets/`` changes exactly
+those relative to ``abl-ref`` (``freezev2`` with one hypothesis per mask, as the paper's rows rank poses
+across masks, L525 and L878 of the paper's .tex; tests/pipelines/test_ablations.py asserts it). Row 1 of Table 4 scores RANSAC by inlier
 ratio and ranks by S_ICP alone (alpha = beta = 0), so its fine score's kind does not enter;
 row 2 replaces both feature scores by inlier ratios.
 """
@@ -20,8 +21,9 @@ from dataclasses import dataclass, field
 CITATION = ("A. Caraffa, D. Boscaini, F. Poiesi. Accurate and efficient zero-shot 6D pose estimation with frozen "
             "foundation models (FreeZeV2). Tables 4 and 5.")
 DATASETS = ("LM-O", "T-LESS", "TUD-L", "IC-BIN", "YCB-V")
-REFERENCE_PRESET = "freezev2"
-"""The config every row is compared with (Table 4 row 8 = Table 5 row 2, "ours")."""
+REFERENCE_PRESET = "abl-ref"
+"""The config every row is compared with (Table 4 row 8 = Table 5 row 2, "ours"): ``freezev2``, one hypothesis
+per mask."""
 
 
 @dataclass(frozen=True)
@@ -29,10 +31,10 @@ class PaperRow:
     """One row of the paper's ablation tables.
 
     Attributes:
-        preset: the bopbench preset that reproduces it (``freezev2`` for the reference row).
+        preset: the bopbench preset that reproduces it (``abl-ref`` for the reference row).
         table, row: where it is in the paper (table 4 or 5, row number).
         configuration: the row's label in the paper, in words.
-        fields: config fields changed relative to ``freezev2`` (dotted key → value).
+        fields: config fields changed relative to ``abl-ref`` (dotted key → value).
         ar: AR in percent per dataset of :data:`DATASETS`.
         mean_ar: the mean AR (percent) the paper prints.
         seconds: mean seconds per image (Table 5 only), else None.
@@ -49,7 +51,7 @@ class PaperRow:
 
 
 ROWS: tuple[PaperRow, ...] = (
-    PaperRow("freezev2", 4, 8, "k=10, α=1, β=1, γ=1 (ours)", {},
+    PaperRow("abl-ref", 4, 8, "k=10, α=1, β=1, γ=1 (ours)", {},
              (73.3, 59.7, 95.2, 60.9, 87.8), 75.4, 1.5),
     PaperRow("abl-ransac-inliers-a0b0g1", 4, 1, "RANSAC by inlier ratio; k=10, α=0, β=0, γ=1",
              {"matching.score": "inliers", "refinement.alpha": 0.0, "refinement.beta": 0.0},

@@ -1,7 +1,10 @@
 """Frozen, typed hyper-parameters of the FreeZeV2 stages.
 
-Defaults are the paper's ("Experimental setup"), with the offline default backends
-(XFeat for vision, FPFH for geometry). Each stage reads only its own section; the pipeline
+Defaults are the ``freezev2`` preset's: the paper's hyper-parameters ("Experimental setup") with the
+offline default backends (XFeat for vision, FPFH for geometry) and the deviations that help those
+backends. The paper's own value of every field (or that the paper is silent on it) is recorded in
+``bopbench.pipelines.paper_recipe`` and applied by the ``freezev2-paper`` preset; docs/deviations.md
+names, justifies and measures each difference. Each stage reads only its own section; the pipeline
 hashes exactly that section (plus the backend names it uses) into the stage's cache key.
 """
 from __future__ import annotations
@@ -43,6 +46,10 @@ class QueryConfig:
     view_weight: Literal["cosine", "uniform"] = "cosine"  # "cosine" (|n . view dir|) or "uniform"
     geo_scales: tuple = (0.3, 0.4)  # neighbourhood radii, fraction of the diameter
     geo_dim: int = 32  # per scale; fused dim = 2 * len(geo_scales) * geo_dim
+    # true: each scale's geometric descriptor is mapped to geo_dim by a PCA fitted on the query (FPFH's 33 -> 32
+    # needs it); false (the paper's Eq. 1-2: only the visual features are reduced): the backend's descriptor as
+    # it is, which needs the backend's dimension to equal geo_dim (GeDi: 32)
+    geo_pca: bool = True
     n_views_batch: int = 18  # views per backbone forward pass
     crop_size: int = 224  # each view's object crop (square box around the rendered mask) is resized to this
     geo_voxel_rel: float = 0.04  # geometric support cloud voxel size, x diameter (targets reuse it)
@@ -68,10 +75,16 @@ class TargetConfig:
     n_dense_points: int = 3000  # P_T^dense
     dense_max_points: int = 3000  # cap for the "dense" baseline's feature points
     crop_size: int = 224  # crop resized to this for the visual backbone
-    depth_outlier_rel: float = 1.0  # drop masked depth farther than this * diameter from the median
+    # drop masked depth farther than this * diameter from the median; 0: keep all of it (the paper has no filter)
+    depth_outlier_rel: float = 1.0
+    # support cloud of the geometric descriptors: "voxel" = all masked depth voxelised at the query's voxel size
+    # (query.geo_voxel_rel, the density of the query's support); "dense" (the paper, L478-479) = P_T^dense
+    geo_support: Literal["voxel", "dense"] = "voxel"
     mask_background: bool = True  # black out crop pixels outside the mask (query renders have a black background)
     min_points: int = 3  # fewer feature points than this -> EmptyTargetError
-    vis_rotations: Literal[1, 2, 4] = 4  # 1 (paper): average the crop's visual map over 90-degree rotations (= query's)
+    # average the crop's visual map over this many 90-degree rotations (must equal query.vis_rotations); 1: one
+    # plain pass (the paper)
+    vis_rotations: Literal[1, 2, 4] = 4
     photometric: Photometric = "none"  # normalisation of the masked crop's object pixels (= query.photometric)
 
 
@@ -91,11 +104,15 @@ class MatchingConfig:
     tau_inlier_rel: float = 0.03  # x diameter
     edge_ratio_min: float = 0.9  # triplet pruning: query/target edge length ratio within [r, 1/r]
     score: Literal["feature", "inliers"] = "feature"  # S_feat (Eq. 5) | plain inlier ratio
+    # S_feat's sum (Eq. 5): "best" = each target point counts once, with its best inlier correspondence (in
+    # [0, 1] like the inlier ratio); "sum" (the paper's Eq. 5 as written) = the sum over all inlier pairs (j, i),
+    # / |P_T^sparse| (with k = 10 a target point with several inlier neighbours counts several times)
+    s_feat_form: Literal["best", "sum"] = "best"
     batch_size: int = 10000
-    # hypotheses passed to refinement: 1 = the paper (the best one); H > 1 (default 3; 5 gave the same accuracy:
-    # tiny 72 vs 72 hits over seeds 0-2, default preset 0.919 both, at 2 more screening ICPs) = the H best mutually distinct
-    # hypotheses are each refined and the best S_final kept (helps texture-less objects whose wrong
-    # "flipped" poses can out-score the right one on ambiguous correspondences)
+    # hypotheses passed to refinement: 1 = the paper (the best one, L521 and L525); H > 1 (default 3; 5 gave the
+    # same accuracy: tiny 72 vs 72 hits over seeds 0-2, default preset 0.919 both, at 2 more screening ICPs) = the
+    # H best mutually distinct hypotheses are each refined and the best S_final kept (helps texture-less objects
+    # whose wrong "flipped" poses can out-score the right one on ambiguous correspondences)
     n_hypotheses: int = 3
     # with n_hypotheses > 1: "distinct" is judged modulo the object's symmetries (models_info.json, expanded as
     # the evaluator does, continuous ones every 0.1 rad): a pose equivalent to a kept one under a listed symmetry
@@ -114,10 +131,10 @@ class RefinementConfig:
     # with matching.n_hypotheses > 1: each hypothesis is screened with this many ICP iterations (on every
     # 2nd source point), and the best (by S_final) is refined again from its coarse pose with icp_max_iterations
     icp_screen_iterations: int = 5
-    icp_max_corr_rel: float = 0.05  # ICP correspondence distance, x diameter
-    # ICP cost (the paper's ICP, as it ran before: icp_relative_change = 1e-6, Open3D's default, and
-    # icp_source_stride = 1). ICP stops before icp_max_iterations (or icp_screen_iterations) once both its fitness and
-    # its inlier RMSE change by less than icp_relative_change from one iteration to the next (Open3D's
+    icp_max_corr_rel: float = 0.05  # ICP correspondence distance, x diameter (the paper: tau_ICP = 0.03)
+    # ICP cost (before: icp_relative_change = 1e-6, Open3D's default, and icp_source_stride = 1; the paper
+    # gives no convergence test). ICP stops before icp_max_iterations (or icp_screen_iterations) once both its
+    # fitness and its inlier RMSE change by less than icp_relative_change from one iteration to the next (Open3D's
     # ICPConvergenceCriteria relative_fitness = relative_rmse); its sources are every icp_source_stride-th
     # camera-facing query point (screening runs take every 2nd of those). 1e-4 and 2: ~40 % less refinement time at
     # equal accuracy (synth default, 20 images, seeds 0/1/2: MSSD < 0.1 d 0.885/0.919/0.905 either way, AR_MSSD
@@ -130,8 +147,10 @@ class RefinementConfig:
     beta: float = 1.0
     gamma: float = 1.0
     score: Literal["feature", "inliers"] = "feature"  # S_feat | inlier ratios instead of S_feat
-    icp_method: Literal["point_to_plane", "point_to_point"] = "point_to_plane"  # target normals from 20-NN
-    icp_visible_only: bool = True  # ICP sources: only query points facing the camera at the coarse pose
+    # "point_to_plane": target normals from 20-NN; "point_to_point": the ICP the paper cites (Besl & McKay 1992)
+    icp_method: Literal["point_to_plane", "point_to_point"] = "point_to_plane"
+    # ICP sources: only query points facing the camera at the coarse pose; false: all of P_Q (the paper, L529)
+    icp_visible_only: bool = True
     # SAR, symmetry-aware refinement (FreeZe, Caraffa et al. 2024): the refined pose is rotated about the model's
     # principal axes (through the centroid of P_Q; our choice of axes, FreeZe does not list them) by each of
     # sar_angles_deg; each rotated pose gets a short ICP (icp_screen_iterations); those that fit the depth about as

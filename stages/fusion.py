@@ -2,11 +2,16 @@
 
 Fitted once on a query object's features and applied unchanged to every target of that object:
 - visual: PCA to the total geometric dimension (``n_scales * geo_dim``) so both modalities
-  have the same number of components;
-- geometric, per scale: the backend's native descriptor is mapped to ``geo_dim`` by a PCA
-  fitted on the query (identity-free: FPFH's 33 -> 32 drops the least-variance direction;
-  GeDi's 32 -> 32 is a centred rotation, which keeps cosine geometry up to the centring).
-  Each scale is L2-normalised, the scales concatenated and L2-normalised again (equal weight).
+  have the same number of components (the paper's Eq. 1-2);
+- geometric, per scale: with ``query.geo_pca`` (the default; not the paper's form, which reduces
+  only the visual features) the backend's native descriptor is mapped to ``geo_dim`` by a
+  mean-centred PCA fitted on the query (FPFH's 33 -> 32 drops the least-variance direction;
+  GeDi's 32 -> 32 is a centred rotation, which changes cosines by the centring). Without it
+  (``query.geo_pca = false``, the paper's form) the basis is the identity (:func:`identity_basis`:
+  the descriptor as the backend gives it; its dimension must be ``geo_dim``).
+  Each scale is L2-normalised, the scales concatenated and L2-normalised again (equal weight; the
+  paper normalises the concatenation only, which is the same for GeDi, whose descriptors are unit
+  vectors already).
 The fused vector is ``[v, g] / sqrt(2)`` with ``v``, ``g`` unit vectors, hence unit norm: the
 cosine similarity downstream is a dot product.
 """
@@ -50,6 +55,17 @@ def fit_pca(x: np.ndarray, k: int, what: str = "features") -> PCABasis:
     signs = np.sign(comps[np.arange(k), np.abs(comps).argmax(axis=1)])
     comps = comps * np.where(signs == 0, 1.0, signs)[:, None]
     return PCABasis(mean.astype(np.float32), comps.astype(np.float32))
+
+
+def identity_basis(d: int, k: int, what: str = "features") -> PCABasis:
+    """The basis that leaves (N, ``d``) descriptors as they are (mean 0, components the identity).
+
+    Raises ConfigError when ``d != k``: without a PCA the descriptor must already have the fused dimension's share.
+    """
+    if d != k:
+        raise ConfigError(f"fusion: query.geo_pca = false keeps {what} as they are, but their dimension {d} is not "
+                          f"query.geo_dim = {k}; set query.geo_pca = true (a PCA to {k}) or query.geo_dim = {d}")
+    return PCABasis(np.zeros(d, np.float32), np.eye(d, dtype=np.float32))
 
 
 def l2n(x: np.ndarray, eps: float = 1e-12) -> np.ndarray:

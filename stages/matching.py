@@ -9,11 +9,12 @@ object's diameter, estimates one rigid transform per surviving triplet (batched 
 reflections corrected) and scores every hypothesis over ALL correspondences:
 
 - inliers: ``||R p_Q + t - p_T|| < tau_inlier = cfg.tau_inlier_rel * diameter`` (Eq. 4);
-- ``cfg.score == "feature"``: ``S_feat = (1/|P_T^sparse|) * sum_j max_{i: (j,i) inlier} cos(f_T^j, f_Q^i)``
-  (Eq. 5). Choice: each target point counts at most once, with its best inlier
-  correspondence, so the score lies in [0, 1] like the inlier ratio (with ``k = 10`` the
-  literal sum over inlier pairs would reward target points with many near-duplicate
-  neighbours);
+- ``cfg.score == "feature"``: ``S_feat`` (Eq. 5). ``cfg.s_feat_form == "best"`` (default, not the
+  paper's form): ``(1/|P_T^sparse|) * sum_j max_{i: (j,i) inlier} cos(f_T^j, f_Q^i)``, each target
+  point counts at most once, with its best inlier correspondence, so the score lies in [0, 1]
+  like the inlier ratio (with ``k = 10`` the literal sum over inlier pairs rewards target points
+  with many near-duplicate neighbours). ``"sum"`` (Eq. 5 as the paper writes it):
+  ``(1/|P_T^sparse|) * sum_{(j,i) inlier} cos(f_T^j, f_Q^i)``;
 - ``cfg.score == "inliers"``: the plain inlier ratio over ``P_T^sparse``, i.e. the
   fraction of target points with at least one inlier correspondence (paper ablation).
 
@@ -110,7 +111,8 @@ class CoarsePose:
         reason: why not valid ("" when valid).
         corr_target_idx / corr_query_idx: (C,) int64 the correspondences (target point j, query point i),
             k per target point in descending cosine; corr_cos: (C,) float32 their cosine similarity.
-        tau_inlier: mm; diameter: mm; seed: the RANSAC seed; score_kind: "feature" | "inliers".
+        tau_inlier: mm; diameter: mm; seed: the RANSAC seed; score_kind: "feature" | "inliers";
+            s_feat_form: ``matching.s_feat_form`` ("best" | "sum"), which refinement's S_feat^fine follows.
         hyp_R (H, 3, 3), hyp_t (H, 3), hyp_s_feat (H,), hyp_inlier_ratio (H,): with
             ``cfg.n_hypotheses = H > 1``, the H best mutually distinct hypotheses (index 0 = R, t),
             in float64 and the original frames, for refinement to choose from; empty when H = 1.
@@ -139,6 +141,7 @@ class CoarsePose:
     diameter: float = 0.0
     seed: int = 0
     score_kind: str = "feature"
+    s_feat_form: str = "best"
     hyp_R: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)), repr=False)
     hyp_t: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)), repr=False)
     hyp_s_feat: np.ndarray = field(default_factory=lambda: np.zeros(0), repr=False)
@@ -315,21 +318,25 @@ def score_hypotheses(
     k: int,
     tau: float,
     kind: str,
+    form: str = "best",
 ) -> torch.Tensor:
     """Scores of B hypotheses over all correspondences (grouped k per target point).
 
     Args:
         R: (B, 3, 3), t: (B, 3) hypotheses in the centred frames; design: (17, C) from
         :func:`_corr_design`; corr_cos: (C,) cosines, C = n_target * k, descending per group.
+        form: ``matching.s_feat_form``: "best" (best inlier per target point) or "sum" (every inlier pair).
     Returns:
-        (B,) float32 ``S_feat`` (Eq. 5, best inlier per target point) or inlier ratio.
+        (B,) float32 ``S_feat`` (Eq. 5) or inlier ratio.
     """
     w = _hyp_design(R, t)
     out = torch.empty(len(w), dtype=torch.float32, device=w.device)
     tau2 = float(tau) ** 2
     for s in range(0, len(w), SCORE_CHUNK):
         inl = (w[s : s + SCORE_CHUNK] @ design) < tau2
-        if kind == "feature":
+        if kind == "feature" and form == "sum":
+            out[s : s + SCORE_CHUNK] = torch.where(inl, corr_cos, 0.0).sum(dim=1) / n_target
+        elif kind == "feature":
             best = torch.where(inl, corr_cos, -2.0).view(-1, n_target, k).amax(dim=2)
             out[s : s + SCORE_CHUNK] = torch.where(best > -1.5, best, 0.0).sum(dim=1) / n_target
         else:
@@ -347,12 +354,13 @@ def pose_scores(
     corr_cos: np.ndarray,
     n_target: int,
     tau: float,
+    form: str = "best",
 ) -> tuple[float, float, int, int]:
     """Eq. 5 and the inlier ratio of ONE pose (float64 reference, also used by refinement).
 
     Args:
         R (3, 3), t (3,) mm: model -> camera; p_target (n, 3) camera mm; p_query (N, 3) model mm;
-        corr_*: (C,) the correspondences; n_target = |P_T^sparse|; tau mm.
+        corr_*: (C,) the correspondences; n_target = |P_T^sparse|; tau mm; form: ``matching.s_feat_form``.
     Returns:
         (S_feat, inlier_ratio, n_inlier_target_points, n_inlier_correspondences).
     """
@@ -364,7 +372,8 @@ def pose_scores(
     best = np.full(n_target, -np.inf)
     np.maximum.at(best, corr_target_idx[inl], corr_cos[inl].astype(np.float64))
     hit = np.isfinite(best)
-    return float(best[hit].sum() / n_target), float(hit.sum() / n_target), int(hit.sum()), int(inl.sum())
+    s_feat = best[hit].sum() if form == "best" else corr_cos[inl].astype(np.float64).sum()
+    return float(s_feat / n_target), float(hit.sum() / n_target), int(hit.sum()), int(inl.sum())
 
 
 def _invalid(reason: str, n_t: int, n_q: int, cfg: MatchingConfig, diameter: float, seed: int, t0: float,
@@ -449,7 +458,7 @@ def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfi
             ci_all = torch.cat(kept)
             R, t = kabsch_batched(cand_q[ci_all], cand_t[ci_all])  # (V, 3, 3) query -> target triangles
             ts = time.perf_counter()
-            scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score)
+            scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score, cfg.s_feat_form)
             t_score = time.perf_counter() - ts
             j = int(torch.argmax(scores))  # the first maximum = the first sampled among ties
             best_score, best_tri = float(scores[j]), ci_all[j].cpu().numpy().copy()
@@ -466,12 +475,13 @@ def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfi
 
     # The winning triplet's transform again in float64, in the original (uncentred) frames.
     R64, t64 = kabsch(p_q[corr_np[1][best_tri]], p_t[corr_np[0][best_tri]])
-    s_feat, ratio, n_in, n_in_corr = pose_scores(R64, t64, p_t, p_q, *corr_np, n_t, tau)
+    form = cfg.s_feat_form
+    s_feat, ratio, n_in, n_in_corr = pose_scores(R64, t64, p_t, p_q, *corr_np, n_t, tau, form)
     hyp = {}
     if n_hyp > 1:
         syms = symmetries if cfg.symmetry_aware_hypotheses else None
         hyp = _distinct_hypotheses(pool, c_t, c_q, R64, t64, s_feat, ratio, n_hyp, p_t, p_q, corr_np, n_t, tau,
-                                   diameter, syms)
+                                   diameter, syms, form)
     return CoarsePose(
         **hyp,
         R=R64, t=t64, score=s_feat if cfg.score == "feature" else ratio, s_feat=s_feat, inlier_ratio=ratio,
@@ -479,7 +489,7 @@ def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfi
         n_correspondences=len(corr_np[0]), iterations=int(n_drawn), n_valid_hypotheses=n_valid,
         seconds=time.perf_counter() - t0, seconds_scoring=t_score, valid=True, reason="",
         corr_target_idx=corr_np[0], corr_query_idx=corr_np[1], corr_cos=corr_np[2],
-        tau_inlier=tau, diameter=float(diameter), seed=int(seed), score_kind=cfg.score,
+        tau_inlier=tau, diameter=float(diameter), seed=int(seed), score_kind=cfg.score, s_feat_form=form,
     )
 
 
@@ -487,6 +497,8 @@ def _check_config(cfg: MatchingConfig) -> None:
     """ConfigError for a score, k or iteration count coarse_pose cannot use."""
     if cfg.score not in SCORES:
         raise ConfigError(f"matching.score: unknown score {cfg.score!r}; expected one of {SCORES}")
+    if cfg.s_feat_form not in ("best", "sum"):
+        raise ConfigError(f"matching.s_feat_form: unknown {cfg.s_feat_form!r}; expected best or sum")
     if cfg.k < 1 or cfg.ransac_iterations < 0:
         raise ConfigError(f"matching: k must be >= 1 and ransac_iterations >= 0, got k={cfg.k}, "
                           f"ransac_iterations={cfg.ransac_iterations}")
@@ -522,7 +534,7 @@ def _sample_triplets(n_t: int, k: int, cand_t, cand_q, diameter: float, cfg: Mat
 
 
 def _distinct_hypotheses(pool, c_t, c_q, R0, t0, s0, r0, n_hyp, p_t, p_q, corr, n_t, tau, diameter,
-                         symmetries=None) -> dict:
+                         symmetries=None, form: str = "best") -> dict:
     """The ``n_hyp`` best hypotheses (the winner first), pairwise distinct: more than
     ``HYP_DIST_REL`` x diameter apart in translation or ``HYP_ANGLE_DEG`` in rotation, modulo the
     object's ``symmetries`` (S, 4, 4) when given (a pose equivalent to a kept one under a listed
@@ -553,7 +565,7 @@ def _distinct_hypotheses(pool, c_t, c_q, R0, t0, s0, r0, n_hyp, p_t, p_q, corr, 
                 continue
             j = idx[i]
             R, t = kabsch(p_q[corr[1][tris[j]]], p_t[corr[0][tris[j]]])
-            f, r, *_ = pose_scores(R, t, p_t, p_q, *corr, n_t, tau)
+            f, r, *_ = pose_scores(R, t, p_t, p_q, *corr, n_t, tau, form)
             Rs.append(R), ts.append(t), sf.append(f), ir.append(r)
             if len(Rs) >= n_hyp:
                 break

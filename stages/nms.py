@@ -3,8 +3,8 @@
 Paper, "Our method" → Non-Maximum Suppression: per image and object, candidates are sorted by
 ``S_final`` (descending; equal scores keep their input order) and greedily kept unless
 their translation lies closer than ``cfg.dist_rel * diameter`` (default 0.1, i.e. 10 % of the
-object's diameter) to an already kept pose. 6D localization keeps the ``N = inst_count``
-best survivors; 6D detection keeps all. Invalid poses are dropped first.
+object's diameter; our value: the paper names no threshold, L546) to an already kept pose. 6D
+localization keeps the ``N = inst_count`` best survivors; 6D detection keeps all. Invalid poses are dropped first.
 """
 from __future__ import annotations
 

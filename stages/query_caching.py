@@ -27,7 +27,8 @@
    choice with GeDi): one descriptor on the whole-model support cloud = ``P_Q^raw`` voxelised
    at ``geo_voxel_rel * diameter``, normals oriented like the mesh normals.
 6. Fusion (``bopbench.stages.fusion``): PCA of the visual part to ``len(geo_scales) * geo_dim``,
-   each scale's geometric descriptor PCA'd to ``geo_dim``; fused ``[norm(PCA(f_vis)),
+   each scale's geometric descriptor PCA'd to ``geo_dim`` (``geo_pca``; false: kept as it is, the
+   paper's form); fused ``[norm(PCA(f_vis)),
    norm(f_geo)] / sqrt(2)``, unit norm, ``2 * len(geo_scales) * geo_dim`` (128) dims.
 """
 from __future__ import annotations
@@ -48,7 +49,7 @@ from . import feature_records as rec
 from .backends.base import GeometricBackend, VisualBackend
 from .backends.pointcloud import estimate_normals, subsample_indices, voxel_support
 from .config import QueryConfig
-from .fusion import PCABasis, fit_pca, fused_features
+from .fusion import PCABasis, fit_pca, fused_features, identity_basis
 from .photometric import normalized_pixels
 from .target_features import crop_square, image_to_crop, rotation_averaged_features, square_box
 
@@ -373,7 +374,9 @@ def query_features(
 
     # ---- PCA + fusion
     vis_pca = fit_pca(f_vis, n_scales * cfg.geo_dim, what=f"{visual.name} visual features")
-    geo_pcas = [fit_pca(g, cfg.geo_dim, what=f"{geometric.name} descriptors") for g in f_geo]
+    what = f"{geometric.name} descriptors"
+    geo_pcas = [fit_pca(g, cfg.geo_dim, what=what) if cfg.geo_pca else identity_basis(g.shape[1], cfg.geo_dim, what)
+                for g in f_geo]
     feats = fused_features(f_vis, f_geo, vis_pca, geo_pcas)
 
     return QueryFeatures(

@@ -3,17 +3,22 @@
 Paper, "Our method" → Pose Refinement:
 
 - ICP (Open3D ``registration_icp``, point-to-plane by default (target normals from the 20
-  nearest neighbours; point-to-point slides along smooth surfaces), point-to-point selectable)
-  aligns the query points to the dense target cloud, starting at the coarse pose, with the
-  correspondence distance ``cfg.icp_max_corr_rel * diameter``. Choice: with
+  nearest neighbours; point-to-point slides along smooth surfaces), point-to-point selectable:
+  the ICP the paper cites, Besl & McKay 1992) aligns the query points to the dense target cloud,
+  starting at the coarse pose, with the correspondence distance ``cfg.icp_max_corr_rel *
+  diameter`` (default 0.05; the paper's ICP works at tau_ICP = 0.03, L529-533, L564). Choice: with
   ``cfg.icp_visible_only`` (default) only the query points whose normal faces the camera at
   the coarse pose are ICP sources (a depth map can only see those; the far side would
-  otherwise be pulled onto the near surface). Without normals all points are used.
+  otherwise be pulled onto the near surface); the paper aligns all of P_Q
+  (``icp_visible_only = false``). Without normals all points are used. Every
+  ``cfg.icp_source_stride``-th source is used, and ICP stops after ``icp_max_iterations`` or once
+  fitness and RMSE change by less than ``icp_relative_change`` (the paper gives no stopping rule).
 - ``S_ICP`` (Eq. 6) = fraction of ALL query points within ``tau_icp = cfg.tau_icp_rel *
   diameter`` of the target cloud after ICP, ``|{...}| / |P_Q|`` as in the paper. With a full
   model only the visible part can match, so ``S_ICP`` is at most about 0.5 even for a perfect
   pose; the fraction over the camera-facing points is reported as ``s_icp_visible``.
-- ``S_feat^fine``: Eq. 5 at the refined pose on the coarse stage's correspondences.
+- ``S_feat^fine``: Eq. 5 at the refined pose on the coarse stage's correspondences (in the coarse
+  stage's ``s_feat_form``).
 - ``S_final = S_coarse^alpha * S_fine^beta * S_ICP^gamma`` with ``0^0 = 1``. ``cfg.score ==
   "inliers"`` uses the inlier ratios over ``P_T^sparse`` instead of ``S_feat`` (ablation Row 2).
 
@@ -551,7 +556,8 @@ def _refine_one(R0, t0_, s_feat_c, ratio_c, coarse, p_t, p_q, normals, dense, tg
 
     n_t = int(coarse.n_target_points)
     s_feat_fine, ratio_fine, *_ = pose_scores(R, t, p_t, p_q, coarse.corr_target_idx, coarse.corr_query_idx,
-                                             coarse.corr_cos, n_t, float(coarse.tau_inlier))
+                                             coarse.corr_cos, n_t, float(coarse.tau_inlier),
+                                             str(getattr(coarse, "s_feat_form", "best")))
     if cfg.score == "feature":
         s_c, s_f = s_feat_c, s_feat_fine
     else:

@@ -7,13 +7,15 @@ back-projected (``P_T^sparse``, camera frame, mm). One forward pass of the visua
 the crop (resized to ``crop_size``; background outside the mask blacked out when
 ``mask_background``, as the query's renders have a black background) gives their visual
 features (bilinear samples of the dense map at the patch centres). ``P_T^dense``: the masked
-depth back-projected, outliers dropped (``|z - median z| > depth_outlier_rel * diameter``),
-deterministically subsampled to ``n_dense_points``. Geometric descriptors of the feature points
-come from their neighbourhoods in the masked depth cloud (all valid pixels, the superset of
-``P_T^dense``), voxelised at the query's voxel size (so that query and target support clouds
-have the same density), normals estimated with the query's
-normal radius and oriented towards the camera, radii = the query's (diameter x scales). The
-query's PCA bases and the same fusion give the fused descriptors.
+depth back-projected, outliers dropped (``|z - median z| > depth_outlier_rel * diameter``; not
+in the paper, which filters nothing: ``depth_outlier_rel = 0``), deterministically subsampled to
+``n_dense_points``. Geometric descriptors of the feature points come from their neighbourhoods in
+a support cloud: ``geo_support = "voxel"`` (default) the masked depth cloud (all valid pixels,
+the superset of ``P_T^dense``) voxelised at the query's voxel size (so that query and target
+support clouds have the same density); ``"dense"`` (the paper, L478-479) ``P_T^dense`` itself.
+Normals are estimated with the query's normal radius and oriented towards the camera, radii =
+the query's (diameter x scales). The query's PCA bases and the same fusion give the fused
+descriptors.
 
 Dense mode (FreeZe-style baseline, ``mode == "dense"``): every masked pixel with valid depth
 (outliers dropped, subsampled to ``dense_max_points``) is a feature point, with visual features
@@ -231,7 +233,7 @@ def target_features(
     t1 = time.perf_counter()
     f_vis = _visual_features(rgb, m, box, uv, cfg, visual)
     t2 = time.perf_counter()
-    f_geo = _geometric_features(pts_all, pts, query, geometric)
+    f_geo = _geometric_features(pts_all if cfg.geo_support == "voxel" else None, dense, pts, query, geometric)
     t3 = time.perf_counter()
 
     feats = fused_features(f_vis, f_geo, query.vis_pca, query.geo_pcas)
@@ -257,6 +259,8 @@ def _check_inputs(rgb, depth, cfg: TargetConfig, query, visual, geometric) -> No
         raise DataError(f"target_features: rgb must be (H, W, 3) uint8 matching depth {depth.shape}; got {rgb.shape} {rgb.dtype}")
     if cfg.mode not in FEATURE_PIXELS:
         raise DataError(f"target.mode: unknown mode {cfg.mode!r}; known: {', '.join(sorted(FEATURE_PIXELS))}")
+    if cfg.geo_support not in ("voxel", "dense"):
+        raise DataError(f"target.geo_support: unknown {cfg.geo_support!r}; known: dense, voxel")
     if visual.name != query.visual_backend or geometric.name != query.geometric_backend:
         raise DataError(
             f"target_features: backends ({visual.name}, {geometric.name}) differ from the query's "
@@ -271,16 +275,17 @@ def _check_inputs(rgb, depth, cfg: TargetConfig, query, visual, geometric) -> No
 
 
 def _valid_depth(m: np.ndarray, depth: np.ndarray, cfg: TargetConfig, query, window) -> np.ndarray:
-    """(H, W) bool: mask pixels with depth, within ``depth_outlier_rel`` diameters of its median
-    (EmptyTargetError for a mask without depth). ``window``: :func:`mask_window` of the non-empty ``m``; only its
+    """(H, W) bool: mask pixels with depth, within ``depth_outlier_rel`` diameters of its median when
+    ``depth_outlier_rel > 0`` (EmptyTargetError for a mask without depth). ``window``: :func:`mask_window` of the non-empty ``m``; only its
     pixels are looked at."""
     d = float(query.diameter)
     dw = depth[window]
     vw = m[window] & np.isfinite(dw) & (dw > 0)
     if not vw.any():
         raise EmptyTargetError(f"target_features: obj {query.obj_id}: no valid depth inside the mask ({int(m.sum())} px)")
-    z_med = float(np.median(dw[vw]))
-    vw &= np.abs(dw - z_med) <= cfg.depth_outlier_rel * d
+    if cfg.depth_outlier_rel > 0:  # 0: no filter (the paper's)
+        z_med = float(np.median(dw[vw]))
+        vw &= np.abs(dw - z_med) <= cfg.depth_outlier_rel * d
     valid = np.zeros(m.shape, dtype=bool)
     valid[window] = vw
     return valid
@@ -323,8 +328,10 @@ def _visual_features(rgb, m, box, uv, cfg: TargetConfig, visual) -> np.ndarray:
     return f_vis
 
 
-def _geometric_features(pts_all, pts, query, geometric) -> list:
-    """Geometric descriptors of ``pts`` at the query's radii, from neighbourhoods in the voxelised dense cloud."""
-    support = pts_all[voxel_support(pts_all, query.geo_voxel_mm)]
+def _geometric_features(pts_all, dense, pts, query, geometric) -> list:
+    """Geometric descriptors of ``pts`` at the query's radii, from neighbourhoods in the support cloud: ``pts_all``
+    (every valid masked pixel) voxelised at the query's voxel size, or ``dense`` (P_T^dense) when ``pts_all`` is
+    None."""
+    support = dense if pts_all is None else pts_all[voxel_support(pts_all, query.geo_voxel_mm)]
     normals = estimate_normals(support, query.normal_radius_mm, towards=np.zeros(3))
     return geometric.describe_scales(support, normals, pts, query.geo_radii_mm)

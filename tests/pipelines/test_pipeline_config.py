@@ -12,7 +12,7 @@ from bopbench.stages.config import MethodConfig
 
 
 class TestPresets:
-    def test_freezev2_is_the_paper(self):
+    def test_freezev2_has_the_papers_hyper_parameters(self):
         c = load_preset("freezev2")
         assert isinstance(c, MethodConfig)
         assert (c.matching.k, c.matching.ransac_iterations, c.query.n_points, c.target.n_dense_points) == (10, 10000, 5000, 3000)
@@ -28,15 +28,17 @@ class TestPresets:
             assert "_" not in n  # BOP method names may not contain '_'
 
     def test_ablations_differ_from_base_only_where_they_say(self):
-        base = config_flat(load_preset("freezev2"))
-        diff = lambda p: {k for k, v in config_flat(load_preset(p)).items() if base[k] != v}  # noqa: E731
+        def diff(p, base="abl-ref"):
+            ref = config_flat(load_preset(base))
+            return {k for k, v in config_flat(load_preset(p)).items() if ref[k] != v}
+
+        assert diff("abl-ref", "freezev2") == {"name", "matching.n_hypotheses"}  # one hypothesis per mask
         assert diff("abl-k1") == {"name", "matching.k"}
         assert diff("abl-m-n2") == {"name", "ingestion.extra_masks"}
-        assert diff("abl-target-dense") == {"name", "target.mode"}
+        assert diff("abl-target-dense", "freezev2") == {"name", "target.mode"}
         # Table 4 row 1 names the RANSAC inlier score and a=0, b=0, g=1 (the fine score's kind has no effect then)
         assert diff("abl-ransac-inliers-a0b0g1") == {"name", "matching.score", "refinement.alpha", "refinement.beta"}
-        assert diff("freezev2-dinov2-gedi") == {"name", "backends.visual", "backends.geometric", "backends.dinov2_arch",
-                                                "backends.dinov2_layer"}  # the paper's ViT-g/14 at layer 30
+        assert diff("freezev2-dinov2-gedi", "freezev2-paper") == {"name"}  # the former name of freezev2-paper
 
     def test_config_is_frozen(self):
         c = load_preset("freezev2")

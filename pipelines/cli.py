@@ -196,8 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "--ensembles): presets or TOML files, e.g. freezev2,abl-k1; on a --config other than "
                         "freezev2 each runs as that base with the preset's changes to freezev2 (<preset>@<base>)")
     p.add_argument("--suite", default=None, metavar="NAME",
-                   help="a named set of configs, like --configs: 'ablations' = freezev2 and the ablations of "
-                        "the paper's Tables 4-5 (the report adds a table like the paper's)")
+                   help="a named set of configs, like --configs: 'ablations' = abl-ref (freezev2, one hypothesis "
+                        "per mask) and the ablations of the paper's Tables 4-5; 'deviations' = the config and, one "
+                        "at a time, the config with one of its deviations from the paper reverted, then all (the "
+                        "report adds a table like the paper's)")
     _add_run_options(p, bench=True)
 
     p = sub.add_parser("cache", help="inspect, verify or clear the cache",

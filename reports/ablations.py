@@ -62,10 +62,12 @@ class AblationRow:
     @property
     def verdict(self) -> str | None:
         """Paper rows: "agrees" / "opposite" / "within noise"; deviation rows: "helps" / "hurts" / "within noise"
-        (reverting the deviation lowers / raises the score beyond the noise); None for the reference row or
-        without a paired interval."""
+        (reverting the deviation lowers / raises the score beyond the noise); "no change" when the difference is
+        0 on every resample; None for the reference row or without a paired interval."""
         if self.is_reference or self.within_noise is None:
             return None
+        if self.delta_low == self.delta_high == 0.0:  # the same score on every resample: no pose changed the score
+            return "no change"
         if self.within_noise:
             return "within noise"
         if self.paper is None:
@@ -184,7 +186,7 @@ def _signed(v: float | None, digits: int = 3) -> str:
 
 
 _VERDICT_CLASS = {"agrees": "agree", "helps": "agree", "opposite": "disagree", "hurts": "disagree",
-                  "within noise": "noise"}
+                  "within noise": "noise", "no change": "noise"}
 
 
 def _verdict_cell(a: AblationRow) -> str:

@@ -109,7 +109,8 @@ def test_report_table_rows_changes_paired_intervals_and_verdicts():
     matches = {runs[0].run_id: _matches(ref),
                runs[1].run_id: _matches([h - 2 for h in ref]),  # lower on every image: beyond the noise
                runs[2].run_id: _matches([2, 10] * 6),  # the same mean, a large spread: within noise
-               runs[4].run_id: _matches([h + 1 for h in ref])}  # higher everywhere, the paper: lower
+               runs[4].run_id: _matches([h + 1 for h in ref]),  # higher everywhere, the paper: lower
+               runs[3].run_id: _matches(ref)}  # the same on every image
     (t,) = ablation_tables(runs, matches)
     assert (t.dataset, t.ensemble, t.base, t.score_name) == ("synth", "a+b", "freezev2-fast", "AR")
     assert [r.config for r in t.rows] == ["abl-ref@freezev2-fast", "abl-score-a1b1g0@freezev2-fast",
@@ -121,13 +122,15 @@ def test_report_table_rows_changes_paired_intervals_and_verdicts():
     assert k1.delta_high < 0 and k1.verdict == "agrees" and k1.agrees is True
     assert m2.delta_low < 0 < m2.delta_high and m2.verdict == "within noise" and m2.agrees is None
     assert mn.delta_low > 0 and mn.verdict == "opposite" and mn.agrees is False
-    assert g0.delta == 0 and g0.delta_low is None and g0.verdict is None  # no matching results: no pairing
+    assert g0.delta == 0 and g0.verdict == "no change"
+    no_pair = ablation_tables(runs, {k: v for k, v in matches.items() if k != runs[3].run_id})[0].rows[1]
+    assert no_pair.delta_low is None and no_pair.verdict is None  # no matching results: no pairing
     page = ablations_html([t])
     assert page.count("<tr data-config=") == 5 and "[0.550, 0.650]" in page
     k1_row = page.split("data-config='abl-k1@freezev2-fast'>")[1].split("</tr>")[0]
     assert "—" in k1_row and "74.7" in k1_row and "-0.7" in k1_row and "agrees" in k1_row
-    assert "no paired interval" in page.split("data-config='abl-score-a1b1g0@freezev2-fast'>")[1].split("</tr>")[0]
-    assert "1 agrees, 1 opposite, 1 within noise" in page
+    assert "no change" in page.split("data-config='abl-score-a1b1g0@freezev2-fast'>")[1].split("</tr>")[0]
+    assert "1 agrees, 1 opposite, 1 within noise, 1 no change" in page
     assert ablation_tables(runs[5:]) == []
 
 

@@ -82,8 +82,8 @@ def _rec(config, ar=None, ci=None, t=1.0, **params):
 
 
 def _matches(hits):
-    """BOP19 matching results of one object, one target per image, MSSD only: image i counts hits[i] of the 10
-    thresholds (AR = mean(hits) / 10 / ... as the evaluator's mean over thresholds and targets)."""
+    """BOP19 matching results of one object, one target per image, MSSD only: the target of image i is matched at
+    hits[i] of the 10 thresholds (so AR = mean(hits) / 10)."""
     import numpy as np
 
     from bopbench.evaluation.image_matches import Bop19Matches

@@ -154,7 +154,7 @@ def test_report_deviation_table_verdicts_on_the_deviation():
 
 @pytest.mark.timeout(400)
 def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, tmp_path, capsys):
-    """`bench --configs freezev2,abl-k1` (tiny synthetic preset, one image, the real stages): one parent
+    """`bench --configs abl-ref,abl-k1` (tiny synthetic preset, one image, the real stages): one parent
     run for the bench, a child per config, the report with the ablation table logged as the
     parent's artifact, the parent ending after its children."""
     from mlflow.tracking import MlflowClient
@@ -166,7 +166,7 @@ def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, tmp_pat
     out = tmp_path / "out"
     rc = main(["bench", "--synth-root", str(tmp_path / "synth-default"), "--synth-preset", "tiny",
                "--limit-images", "1", "--metrics", "mssd,mspd", "--config", "freezev2", "--set", *FAST,
-               "--configs", "freezev2,abl-k1", "--ensembles", "tight", "--bootstrap", "100", "--no-progress",
+               "--configs", "abl-ref,abl-k1", "--ensembles", "tight", "--bootstrap", "100", "--no-progress",
                "--out", str(out), "--cache", str(cache)])
     text = capsys.readouterr().out
     assert rc == 0, text
@@ -174,11 +174,11 @@ def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, tmp_pat
     runs = c.search_runs([c.get_experiment_by_name("bopbench").experiment_id])
     (parent,) = [r for r in runs if r.data.tags["bopbench.role"] == "parent"]
     children = {r.data.tags["config"]: r for r in runs if r.data.tags["bopbench.role"] == "child"}
-    assert set(children) == {"freezev2", "abl-k1"} and parent.data.tags["config"] == "freezev2,abl-k1"
+    assert set(children) == {"abl-ref", "abl-k1"} and parent.data.tags["config"] == "abl-ref,abl-k1"
     assert parent.info.status == "FINISHED" and parent.data.metrics["n_children"] == 2
     assert all(ch.data.tags["mlflow.parentRunId"] == parent.info.run_id for ch in children.values())
     assert parent.info.end_time >= max(ch.info.end_time for ch in children.values())
-    assert children["abl-k1"].data.params["matching.k"] == "1" and children["freezev2"].data.params["matching.k"] == "10"
+    assert children["abl-k1"].data.params["matching.k"] == "1" and children["abl-ref"].data.params["matching.k"] == "10"
     arts = {a.path for a in c.list_artifacts(parent.info.run_id, "report")}
     assert "report/index.html" in arts and "report/figures" in arts
     page = (out / "report" / "index.html").read_text()

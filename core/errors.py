@@ -20,3 +20,7 @@ class ConfigError(BopbenchError):
 
 class BackendError(BopbenchError):
     """A feature backend is unknown or cannot be built (e.g. missing model weights)."""
+
+
+class CacheWriteError(BopbenchError):
+    """A cache entry could not be written (no space left, a read-only or missing folder)."""

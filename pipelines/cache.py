@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from bopbench.core.digest import json_default, digest  # noqa: F401  (digest re-exported: the cache keys' digest)
-from bopbench.core.errors import DataError
+from bopbench.core.errors import CacheWriteError, DataError
 
 DEFAULT_CACHE_DIR = ".bopbench-cache"
 # Metadata field holding the value file's {"bytes": size, "sha256": digest}.
@@ -111,19 +111,31 @@ class Cache:
 
     # -- atomic writes -----------------------------------------------------------------------
     def _atomic_write(self, path: Path, data: bytes) -> None:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        """Write ``data`` to a temporary file beside ``path``, then rename it into place.
+
+        A failed write (no space left, file-size limit, read-only folder) removes the temporary
+        file and raises :class:`CacheWriteError` naming the folder: ``path`` is then either
+        absent or the complete file an earlier write left there, never a partial one.
+        """
+        tmp = None
         try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
             with os.fdopen(fd, "wb") as f:
                 f.write(data)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except FileNotFoundError:
-                pass
+        except BaseException as exc:
+            if tmp is not None:
+                try:
+                    os.unlink(tmp)
+                except FileNotFoundError:
+                    pass
+            if isinstance(exc, OSError):
+                raise CacheWriteError(f"cannot write to the cache folder {path.parent}: "
+                                      f"{exc.strerror or type(exc).__name__} (writing {path.name}, "
+                                      f"{len(data)} bytes); free space there or give another --cache") from exc
             raise
 
     def put(self, key: str, arrays: dict[str, np.ndarray] | None, meta: dict) -> None:
@@ -144,7 +156,13 @@ class Cache:
         record = dict(meta)
         if data is not None:
             record[VALUE_FILE_FIELD] = {"bytes": len(data), "sha256": hashlib.sha256(data).hexdigest()}
-        self._atomic_write(self._path(key, ".json"), json.dumps(record, sort_keys=True, default=json_default).encode())
+        try:
+            self._atomic_write(self._path(key, ".json"),
+                               json.dumps(record, sort_keys=True, default=json_default).encode())
+        except CacheWriteError:
+            if arrays is not None:  # the value this call wrote: no orphan without its metadata
+                self._path(key, ".npz").unlink(missing_ok=True)
+            raise
 
     def put_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
         """Store a value without metadata of its own (then call :meth:`put` with ``arrays=None``)."""

@@ -348,9 +348,17 @@ def _execute(opts, allow_failures: bool, tracker=None) -> tuple[int, object]:
     return 0, run
 
 
+def _preflight(a) -> None:
+    """The run options' checks (counts, scheduler, writable folders) before any work."""
+    from bopbench.pipelines.preflight import check_run_values
+
+    check_run_values(a.workers, a.scheduler, a.threads, a.limit_images, a.out, a.cache)
+
+
 def cmd_run(a) -> int:
     from bopbench.pipelines.run import parse_ensembles
 
+    _preflight(a)
     if a.segmentation or a.ensembles:
         ens = parse_ensembles(a.segmentation, a.ensembles)
     else:  # every segmenter with a detections file, each alone (bench compares their ensembles)
@@ -402,6 +410,7 @@ def cmd_bench(a) -> int:
     """The ensemble comparison: each segmenter alone and their union, the table, then the report."""
     from bopbench.pipelines.config import list_presets
 
+    _preflight(a)
     if a.dataset == "synth":
         root = a.synth_root
         from bopbench.datasets.synth import generate, is_current

@@ -37,7 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
-from bopbench.core.errors import BopbenchError
+from bopbench.core.errors import BopbenchError, CacheWriteError
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.threads import pin_threads
 from bopbench.stages.config import MethodConfig
@@ -297,10 +297,15 @@ def _run(ctx: NodeContext, key: str, stage: str, unit, deps, body) -> dict:
         return _meta(key, stage, unit, ok=False, reason=_reason(exc), failed_stage=stage,
                      seconds=time.perf_counter() - t0, ran=True,
                      traceback=traceback.format_exc(limit=6)[-2000:])
-    if arrays is not None:
-        cache.put_arrays(key, arrays)  # the value write counts as the node's time
-    meta = _meta(key, stage, unit, seconds=time.perf_counter() - t0, **extra)
-    cache.put(key, None, meta)  # metadata last: the commit point
+    try:
+        if arrays is not None:
+            cache.put_arrays(key, arrays)  # the value write counts as the node's time
+        meta = _meta(key, stage, unit, seconds=time.perf_counter() - t0, **extra)
+        cache.put(key, None, meta)  # metadata last: the commit point
+    except CacheWriteError as exc:  # no space, read-only folder: this node fails, no entry is left
+        cache.evict(key)
+        return _meta(key, stage, unit, ok=False, reason=_reason(exc), failed_stage=stage,
+                     seconds=time.perf_counter() - t0, ran=True)
     meta["ran"] = True
     return meta
 

@@ -35,6 +35,7 @@ from bopbench.pipelines import dag
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
 from bopbench.pipelines.nodes import NodeContext, StageSet
+from bopbench.pipelines.preflight import check_run_options
 from bopbench.pipelines.registry import REGISTRY, Registry
 from bopbench.pipelines.scheduling import Executor
 from bopbench.stages.config import MethodConfig
@@ -240,9 +241,7 @@ def _union_candidates(per_seg: list, task: str):
 
 def _selected_images(all_images: list[tuple[int, int]], limit: int | None) -> list[tuple[int, int]]:
     images = sorted(all_images)
-    if limit is not None:
-        if limit < 1:
-            raise ConfigError(f"--limit-images: expected >= 1, got {limit}")
+    if limit is not None:  # >= 1 (preflight.check_run_options)
         images = images[:limit]
     return images
 
@@ -317,6 +316,7 @@ def run_benchmark(opts: RunOptions, tracker=None) -> RunResult:
     import contextlib
 
     check_result_names(opts)
+    check_run_options(opts)
     if tracker is None and opts.track:
         from bopbench.pipelines.tracking import Tracker
 

@@ -13,6 +13,7 @@ from collections import defaultdict
 
 from bopbench.core.errors import ConfigError
 from bopbench.pipelines.cache import stage_of
+from bopbench.pipelines.preflight import check_parallelism
 
 
 class _Bars:
@@ -60,10 +61,7 @@ class Executor:
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, threads: int | None = None,
                  progress: bool = True, on_node=None):
-        if workers is not None and scheduler is not None:
-            raise ConfigError("--workers and --scheduler: give one or the other, not both")
-        if workers is not None and workers < 1:
-            raise ConfigError(f"--workers: expected >= 1, got {workers}")
+        check_parallelism(workers, scheduler, threads)
         self.workers = workers
         self.scheduler = scheduler
         self.threads = threads
@@ -85,7 +83,11 @@ class Executor:
             from distributed import Client, LocalCluster
 
             if self.scheduler:
-                self._client = Client(self.scheduler, timeout=30)
+                try:
+                    self._client = Client(self.scheduler, timeout=30)
+                except OSError as exc:  # refused, timed out, or not a Dask scheduler at that address
+                    raise ConfigError(f"--scheduler {self.scheduler}: could not connect to a Dask scheduler "
+                                      f"({type(exc).__name__}: {exc}); check the address") from None
             else:
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
                                              host="127.0.0.1", dashboard_address="127.0.0.1:0")

@@ -98,7 +98,11 @@ class TestRecords:
     def test_json_parsed_once_per_scene(self, tiny_bop, ds):
         ds.gt(1, 0)
         (tiny_bop.path / "test" / "000001" / "scene_gt.json").write_text("not json")
-        assert ds.gt(1, 5) == ds.gt(1, 5)  # served from the per-scene cache, the file is not re-read
+        got = ds.gt(1, 5)  # from the per-scene cache: the broken file is not re-read
+        assert [g.obj_id for g in got] == [g.obj_id for g in tiny_bop.gt[1][5]]
+        for a, b in zip(got, tiny_bop.gt[1][5], strict=True):
+            np.testing.assert_allclose(a.R, b.R, atol=1e-6)
+            np.testing.assert_allclose(a.t, b.t, atol=1e-6)
         fresh = BopDataset.open(tiny_bop.root, tiny_bop.name)
         with pytest.raises(DataError, match="malformed JSON"):
             fresh.gt(1, 0)

@@ -157,7 +157,10 @@ class TestMspd:
         mp = model_points(pts)
         R, t = gt_pose(rng)
         R_e = axis_angle_to_R(np.array([0.0, 1, 0]), 0.3) @ R
-        assert mspd(R_e, t, R, t, K, mp) == mspd(R_e, t, R, t, K, pts)
+        want = naive_mspd(R_e, t, R, t, K, pts, [np.eye(4)])  # the independent reference, no symmetry
+        assert want > 1.0  # a 0.3 rad error moves the box's corners by pixels
+        assert mspd(R_e, t, R, t, K, mp) == pytest.approx(want, rel=1e-12)
+        assert mspd(R_e, t, R, t, K, pts) == pytest.approx(want, rel=1e-12)
 
 
 class TestVsdFromDist:

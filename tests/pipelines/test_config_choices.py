@@ -32,7 +32,30 @@ def test_choice_fields_are_literals():
     assert got["query.geo_source"] == ("views", "model")  # missed by the old hand-written table
     assert got["task"] == ("localization", "detection") and got["target.vis_rotations"] == (1, 2, 4)
     assert got["query.photometric"] == got["target.photometric"] == ("none", "standardize", "equalize")
-    assert set(got) <= set(valid_keys()) and len(got) == 12
+    assert set(got) <= set(valid_keys())
+    assert set(got) == _literal_fields_in_source()  # every choice field, found a second way
+
+
+def _literal_fields_in_source() -> set[str]:
+    """Dotted keys of the fields whose annotation in stages/config.py's source is ``Literal[...]``
+    or a name assigned a ``Literal[...]`` there (read from the syntax tree, not from the types)."""
+    import ast
+    from pathlib import Path
+
+    tree = ast.parse(Path(stage_config.__file__).read_text(encoding="utf-8"))
+    is_lit = lambda node: isinstance(node, ast.Subscript) and getattr(node.value, "id", "") == "Literal"  # noqa: E731
+    aliases = {t.id for n in tree.body if isinstance(n, ast.Assign) and is_lit(n.value) for t in n.targets}
+    fields = {c.name: [(a.target.id, a.annotation) for a in c.body if isinstance(a, ast.AnnAssign)]
+              for c in tree.body if isinstance(c, ast.ClassDef)}
+    choice = lambda ann: is_lit(ann) or getattr(ann, "id", None) in aliases  # noqa: E731
+    out = set()
+    for name, ann in fields["MethodConfig"]:
+        section = getattr(ann, "id", None)
+        if section in fields:
+            out |= {f"{name}.{f}" for f, a in fields[section] if choice(a)}
+        elif choice(ann):
+            out.add(name)
+    return out
 
 
 @pytest.mark.parametrize("key", sorted(_choice_fields()))

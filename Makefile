@@ -46,8 +46,11 @@ $(STAMP): pyproject.toml
 	@touch $@
 	@echo "bopbench installed in $(VENV)"
 
+# The suite on PYTEST_WORKERS processes (pytest-xdist; 0: one process), whole files per worker (their
+# module fixtures are built once), the 25 slowest tests listed at the end; PYTEST_ARGS: more options.
+PYTEST_WORKERS ?= 2
 test: setup
-	$(PY) -m pytest -q $(PYTEST_ARGS)
+	$(PY) -m pytest -q $(if $(filter-out 0,$(PYTEST_WORKERS)),-n $(PYTEST_WORKERS) --dist loadfile,) --durations=25 $(PYTEST_ARGS)
 
 perf: setup
 	$(PY) benchmarks/run_all.py $(PERF_ARGS)

@@ -7,8 +7,6 @@ and the fix (the CLI prints it and exits with status 2).
 """
 from __future__ import annotations
 
-import errno
-import os
 import socket
 import tempfile
 from pathlib import Path
@@ -65,18 +63,21 @@ def check_scheduler_reachable(address: str, timeout: float = SCHEDULER_CONNECT_S
 
 
 def check_writable_folder(flag: str, folder: Path | str) -> None:
-    """``folder`` exists or can be made, and a file can be written in it (then removed)."""
+    """A file can be written in ``folder``, or in the nearest folder above it that exists (where
+    the run would make it). Nothing is left behind: the probe file is removed, no folder made."""
     p = Path(folder)
+    probe = p
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(f"{flag} {p}: cannot write there (a file of that name is in the way: {probe}); "
+                          "give a writable folder")
     try:
-        p.mkdir(parents=True, exist_ok=True)
-        with tempfile.NamedTemporaryFile(dir=p, prefix=".bopbench-write-check-"):
+        with tempfile.NamedTemporaryFile(dir=probe, prefix=".bopbench-write-check-"):
             pass
     except OSError as exc:
-        why = exc.strerror or type(exc).__name__
-        hint = " (a file of that name is in the way)" if exc.errno in (errno.EEXIST, errno.ENOTDIR) else ""
-        raise ConfigError(f"{flag} {p}: cannot write there ({why}{hint}); give a writable folder") from None
-    if not os.access(p, os.W_OK | os.X_OK):
-        raise ConfigError(f"{flag} {p}: the folder is not writable; give a writable folder")
+        raise ConfigError(f"{flag} {p}: cannot write there ({exc.strerror or type(exc).__name__} in {probe}); "
+                          "give a writable folder") from None
 
 
 def check_run_values(workers: int | None, scheduler: str | None, threads: int | None, limit_images: int | None,
@@ -86,7 +87,7 @@ def check_run_values(workers: int | None, scheduler: str | None, threads: int | 
     check_positive("--limit-images", limit_images, "a number of images")
     if scheduler is not None:
         check_scheduler_reachable(scheduler)
-    check_writable_folder("--out", out_dir)  # the folders last: they are made here
+    check_writable_folder("--out", out_dir)
     check_writable_folder("--cache", cache_dir)
 
 

@@ -39,12 +39,25 @@ def synth_root(tiny_synth_root) -> Path:
 
 
 @pytest.fixture(scope="session")
-def real_ref(synth_root, tmp_path_factory):
+def real_ref(synth_root, shared_folder):
     """One cold, tracked run of the real stages on 4 images of the tiny synthetic dataset,
     ensembles ``tight`` and ``tight+bloated``, one thread (so node seconds add up to wall time).
 
-    Tests that change the cache work on a copy of ``cache_dir`` (:func:`copy_cache`).
+    Made once per session (the workers of ``pytest -n`` share it: the run's result is pickled
+    beside its cache). Read-only: tests that change the cache work on a copy of ``cache_dir``
+    (:func:`copy_cache`).
     """
+    import pickle
+
+    folder = shared_folder("real", lambda d: _real_reference(synth_root, d))
+    ref = pickle.loads((folder / "ref.pickle").read_bytes())
+    ref.opts = RunOptions(**ref.opts)  # the registry (lambdas: not picklable) is the default one
+    return ref
+
+
+def _real_reference(synth_root: Path, d: Path) -> None:
+    import dataclasses
+    import pickle
     import time
     from types import SimpleNamespace
 
@@ -52,7 +65,6 @@ def real_ref(synth_root, tmp_path_factory):
 
     from bopbench.pipelines.run import run_benchmark
 
-    d = tmp_path_factory.mktemp("real")
     opts = RunOptions(dataset="synth", bop_root=synth_root, ensembles=[("tight",), ("tight", "bloated")],
                       cfg=build_config("freezev2", FAST), out_dir=d / "out", cache_dir=d / "cache",
                       limit_images=LIMIT, metrics=("mssd", "mspd"), tracking_uri=f"sqlite:///{d / 'mlflow.db'}",
@@ -60,6 +72,8 @@ def real_ref(synth_root, tmp_path_factory):
     t0 = time.perf_counter()
     run = run_benchmark(opts)
     wall = time.perf_counter() - t0
-    return SimpleNamespace(opts=opts, run=run, wall=wall, dir=d, uri=opts.tracking_uri,
-                           poses={r.label: poses(r.csv_path) for r in run.results},
-                           csv_text={r.label: r.csv_path.read_text() for r in run.results})
+    fields = {f.name: getattr(opts, f.name) for f in dataclasses.fields(opts) if f.name != "registry"}
+    ref = SimpleNamespace(opts=fields, run=run, wall=wall, dir=d, uri=opts.tracking_uri,
+                          poses={r.label: poses(r.csv_path) for r in run.results},
+                          csv_text={r.label: r.csv_path.read_text() for r in run.results})
+    (d / "ref.pickle").write_bytes(pickle.dumps(ref))

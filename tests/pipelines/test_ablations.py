@@ -100,7 +100,7 @@ def test_report_table_rows_changes_intervals_and_directions():
 
 
 @pytest.mark.timeout(400)
-def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, tmp_path, capsys):
+def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, synth_default, tmp_path, capsys):
     """`bench --configs freezev2,abl-k1` (tiny synthetic preset, one image, the real stages): one parent
     run for the bench, a child per config, the report with the ablation table logged as the
     parent's artifact, the parent ending after its children."""
@@ -111,12 +111,13 @@ def test_bench_configs_side_by_side_one_parent_with_the_report(real_ref, tmp_pat
 
     cache = copy_cache(real_ref.opts.cache_dir, tmp_path / "cache")
     out = tmp_path / "out"
-    rc = main(["bench", "--synth-root", str(tmp_path / "synth-default"), "--synth-preset", "tiny",
+    rc = main(["bench", "--synth-root", str(synth_default), "--synth-preset", "tiny",
                "--limit-images", "1", "--metrics", "mssd,mspd", "--config", "freezev2", "--set", *FAST,
                "--configs", "freezev2,abl-k1", "--ensembles", "tight", "--bootstrap", "100", "--no-progress",
                "--out", str(out), "--cache", str(cache)])
     text = capsys.readouterr().out
     assert rc == 0, text
+    assert "generating the synthetic dataset" not in text  # the session's copy is current
     c = MlflowClient(f"sqlite:///{(out / 'mlflow.db').resolve()}")
     runs = c.search_runs([c.get_experiment_by_name("bopbench").experiment_id])
     (parent,) = [r for r in runs if r.data.tags["bopbench.role"] == "parent"]

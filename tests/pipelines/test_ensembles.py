@@ -58,7 +58,8 @@ def test_bench_selection_default_segmentation_and_explicit_list(capsys):
 
 
 @pytest.mark.timeout(400)
-def test_default_bench_runs_seven_ensembles_and_unions_cost_only_nms(real_ref, tmp_path, capsys, monkeypatch):
+def test_default_bench_runs_seven_ensembles_and_unions_cost_only_nms(real_ref, synth_default, tmp_path, capsys,
+                                                                      monkeypatch):
     """`make bench`'s default path (synthetic dataset, segmenters tight, bloated, noisy; tiny preset,
     one image): after the three singles ran, the default bench runs all 7 ensembles and computes
     only the NMS of the 4 unions; every mask node of a union is one of its members' (cache hits)."""
@@ -66,15 +67,15 @@ def test_default_bench_runs_seven_ensembles_and_unions_cost_only_nms(real_ref, t
     real = run_mod.run_benchmark
     monkeypatch.setattr(run_mod, "run_benchmark",
                         lambda opts, tracker=None: runs.append(real(opts, tracker)) or runs[-1])
-    synth_root = tmp_path / "synth-default"
     cache = copy_cache(real_ref.opts.cache_dir, tmp_path / "cache")  # same dataset bytes: same keys
-    common = ["--synth-root", str(synth_root), "--synth-preset", "tiny", "--limit-images", "1",
+    common = ["--synth-root", str(synth_default), "--synth-preset", "tiny", "--limit-images", "1",
               "--metrics", "mssd,mspd", "--config", "freezev2", "--set", *FAST, "--no-progress", "--no-report",
               "--out", str(tmp_path / "out"), "--cache", str(cache)]
     assert main(["bench", "--ensembles", "tight;bloated;noisy", *common]) == 0
     singles = runs[-1]
     assert main(["bench", *common]) == 0
     out = capsys.readouterr().out
+    assert "generating the synthetic dataset" not in out  # the session's copy is current
     full = runs[-1]
     labels = [r.label for r in full.results]
     assert labels == ["tight", "bloated", "noisy", "tight+bloated", "tight+noisy", "bloated+noisy",

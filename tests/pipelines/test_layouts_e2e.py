@@ -76,7 +76,8 @@ def test_bench_every_layout(like_root, shared, name, capsys):
             assert not evaluation.exists()
         else:
             ev = json.loads(evaluation.read_text())
-            assert 0.0 <= ev["AR"] <= 1.0 and "AR_VSD" in ev
+            # BOP19: AR is the mean of AR_VSD, AR_MSSD and AR_MSPD (VSD with this layout's delta)
+            assert ev["AR"] == pytest.approx((ev["AR_VSD"] + ev["AR_MSSD"] + ev["AR_MSPD"]) / 3, abs=1e-12)
     skipped = [ln for ln in out.splitlines() if ln.startswith("evaluation skipped")]
     if name in NO_GT:
         assert len(skipped) == 1 and "no ground truth" in skipped[0] and "scene_gt.json" in skipped[0]

@@ -39,7 +39,10 @@ def test_parent_and_child_runs_with_the_schema(real_ref):
             assert k in m, k
             assert m[k] == pytest.approx(res.metrics[k]), k
         assert "AR_VSD" not in m  # not evaluated in this run (metrics mssd, mspd)
-        assert 0 <= m["AR"] <= 1 and m["n_images"] == LIMIT and m["failed_images"] == 0
+        # AR: the mean of the evaluated metrics' ARs (BOP19), and the run's own evaluation file's
+        assert m["AR"] == pytest.approx((m["AR_MSSD"] + m["AR_MSPD"]) / 2, abs=1e-9)
+        assert m["AR"] == pytest.approx(res.evaluation["AR"], abs=1e-9) and m["AR"] > 0
+        assert m["n_images"] == LIMIT and m["failed_images"] == 0
         assert m["fps"] == pytest.approx(1 / m["mean_time"])
         assert m["cache_misses"] > 0 and m["sec_per_object_query_caching"] > 0
         recalls = {k: v for k, v in m.items() if k.startswith("recall_obj_") and "_ci_" not in k}

@@ -16,8 +16,9 @@ Device: the network, farthest-point sampling and ball queries run on ``device`` 
 ``cuda``, ``cuda:N``); neighbourhoods, LRFs and the random draws stay on the CPU (numpy), so
 the patches fed to the network are the same on every device.
 
-Farthest-point sampling starts at index 0 and ball queries take the first ``nsample`` points
-in index order (padding with the first), as the CUDA ops of pointnet2_ops do; here in torch.
+Farthest-point sampling starts at index 0 and never picks a point within 1e-3 squared norm of
+the origin, and ball queries take the first ``nsample`` points in index order (padding with the
+first), as the CUDA ops of pointnet2_ops do; here in torch.
 Random draws use a generator seeded per call, so results are deterministic.
 """
 from __future__ import annotations
@@ -45,19 +46,26 @@ def _mlp2d(spec: list[int]) -> nn.Sequential:
     return nn.Sequential(*layers)
 
 
+# pointnet2_ops' sampling kernel never picks a point whose squared norm is at most this
+# (``if (mag <= 1e-3) continue;``): in a patch, the points at the centre.
+FPS_SKIP_SQ_NORM = 1e-3
+
+
 def _fps(xyz: torch.Tensor, k: int) -> torch.Tensor:
-    """(B, N, 3) -> (B, k) indices by farthest-point sampling from index 0 (on ``xyz``'s device)."""
+    """(B, N, 3) -> (B, k) indices by farthest-point sampling from index 0 (on ``xyz``'s device),
+    never picking a point within ``FPS_SKIP_SQ_NORM`` squared norm of the origin after index 0."""
     B, N, _ = xyz.shape
     dev = xyz.device
     idx = torch.zeros(B, k, dtype=torch.long, device=dev)
     dist = torch.full((B, N), float("inf"), device=dev)
+    skip = (xyz * xyz).sum(-1) <= FPS_SKIP_SQ_NORM
     cur = torch.zeros(B, dtype=torch.long, device=dev)
     ar = torch.arange(B, device=dev)
     for i in range(k):
         idx[:, i] = cur
         d = ((xyz - xyz[ar, cur][:, None]) ** 2).sum(-1)
         dist = torch.minimum(dist, d)
-        cur = dist.argmax(1)
+        cur = dist.masked_fill(skip, -1.0).argmax(1)
     return idx
 
 

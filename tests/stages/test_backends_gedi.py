@@ -133,3 +133,111 @@ def test_a_wrong_or_partial_checkpoint_names_the_keys(tmp_path):
     torch.save([1, 2, 3], ck)
     with pytest.raises(BackendError, match="pnet_model_state_dict"):
         get_geometric("gedi", BackendConfig(geometric="gedi", gedi_checkpoint=str(ck)))
+
+
+# -- the released network's forward, re-implemented naively ------------------------------------------
+# From the released code at github.com/fabiopoiesi/gedi, commit c13ea4763398a2d80bfa298a0be749505afd2eeb:
+# gedi.py (qnet, PointNet2Feature._forward: the quaternion turned into a rotation through its angle
+# and axis, torchgeometry's quaternion_to_angle_axis then angle_axis_to_rotation_matrix) and
+# backbones/pointnet2_ops_lib/pointnet2_ops/pointnet2_modules.py (PointnetSAModule: use_xyz, offsets
+# to the centre before the features, Conv2d 1x1 + BatchNorm + ReLU, max over the group; GroupAll
+# without centring), with the pointnet2_ops CUDA kernels it builds: furthest point sampling starts at
+# index 0 and never picks a point whose squared norm is <= 1e-3; a ball query takes the first
+# nsample points with d^2 < r^2 in index order and pads with the first. Here in float64, one point at
+# a time, every weight read from the state dict by its released name.
+
+def _bn(x, st, name):
+    return ((x - st[f"{name}.running_mean"]) / np.sqrt(st[f"{name}.running_var"] + 1e-5) * st[f"{name}.weight"]
+            + st[f"{name}.bias"])
+
+
+def _shared_mlp(v, st, prefix, convs):
+    """One point's features through Conv 1x1 (no bias) -> BN -> ReLU for each listed layer."""
+    for conv, bn in convs:
+        w = st[f"{prefix}.{conv}.weight"].reshape(st[f"{prefix}.{conv}.weight"].shape[0], -1)
+        v = np.maximum(_bn(w @ v, st, f"{prefix}.{bn}"), 0.0)
+    return v
+
+
+def _naive_fps(xyz, k):
+    temp, idx, old = np.full(len(xyz), 1e10), [0], 0
+    for _ in range(1, k):
+        best, besti = -1.0, 0
+        for j, p in enumerate(xyz):
+            if p @ p <= 1e-3:  # the kernel's `if (mag <= 1e-3) continue;`
+                continue
+            temp[j] = min(temp[j], float(((p - xyz[old]) ** 2).sum()))
+            if temp[j] > best:
+                best, besti = temp[j], j
+        idx.append(besti)
+        old = besti
+    return idx
+
+
+def _naive_ball(xyz, centre, radius, nsample):
+    hits = [j for j, p in enumerate(xyz) if ((p - centre) ** 2).sum() < radius**2][:nsample]
+    return hits + [hits[0]] * (nsample - len(hits))
+
+
+def _naive_sa(xyz, feats, st, prefix, npoint=None, radius=None, nsample=None):
+    convs = [(0, 1), (3, 4), (6, 7)]
+    if npoint is None:
+        cols = [np.concatenate([xyz[j], feats[j]]) for j in range(len(xyz))]
+        return None, np.max([_shared_mlp(c, st, f"{prefix}.mlps.0", convs) for c in cols], axis=0)
+    centres = [xyz[i] for i in _naive_fps(xyz, npoint)]
+    out = []
+    for c in centres:
+        group = []
+        for j in _naive_ball(xyz, c, radius, nsample):
+            v = xyz[j] - c if feats is None else np.concatenate([xyz[j] - c, feats[j]])
+            group.append(_shared_mlp(v, st, f"{prefix}.mlps.0", convs))
+        out.append(np.max(group, axis=0))
+    return np.array(centres), np.array(out)
+
+
+def _angle_axis_rotation(q):
+    w, v = q[0], q[1:]
+    s = np.linalg.norm(v)
+    theta = 2 * np.arctan2(s, w)
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + np.sin(theta) * K + (1 - np.cos(theta)) * K @ K  # Rodrigues
+
+
+def _naive_gedi(patch, st):
+    """One (3, n) patch -> the released PointNet2Feature's (dim,) descriptor."""
+    h = []
+    for p in patch.T:  # qnet: conv1, conv2 with ReLU, conv3 with BN only, max over the points
+        v = _shared_mlp(p, st, "qnet", [("conv1.0", "conv1.1"), ("conv2.0", "conv2.1")])
+        h.append(_bn(st["qnet.conv3.0.weight"][:, :, 0] @ v, st, "qnet.conv3.1"))
+    f = np.max(h, axis=0)
+    for fc in ("fc1", "fc2"):
+        f = np.maximum(_bn(st[f"qnet.{fc}.0.weight"] @ f, st, f"qnet.{fc}.1"), 0.0)
+    q = st["qnet.fc3.weight"] @ f + st["qnet.fc3.bias"] + np.array([1.0, 0, 0, 0])
+    pc = (_angle_axis_rotation(q / np.linalg.norm(q)) @ patch).T  # (n, 3)
+    xyz, feats = _naive_sa(pc, None, st, "samodule1", 128, 0.2, 32)
+    xyz, feats = _naive_sa(xyz, feats, st, "samodule2", 64, 0.4, 16)
+    _, g = _naive_sa(xyz, feats, st, "samodule3")
+    for lin, bn in ((0, 1), (3, 4)):
+        g = np.maximum(_bn(st[f"fc_layer.{lin}.weight"] @ g, st, f"fc_layer.{bn}"), 0.0)
+    g = st["fc_layer.7.weight"] @ g + st["fc_layer.7.bias"]  # (Dropout: identity in eval)
+    return g / np.linalg.norm(g)
+
+
+def test_network_forward_equals_a_naive_reimplementation_of_the_release():
+    """A fixed random input (two patches of 160 points, one point of each within the kernel's
+    1e-3 squared norm of the centre) through GeDiNet with random released-layout weights, against
+    the naive float64 version above: equal to float32 accuracy."""
+    state = _released_state(seed=3)
+    net = GeDiNet(dim=32).eval()
+    net.load_state_dict(state)
+    rng = np.random.default_rng(7)
+    patches = rng.uniform(-1, 1, size=(2, 3, 160))
+    patches /= np.maximum(1.0, np.linalg.norm(patches, axis=1, keepdims=True))  # inside the unit ball
+    patches[:, :, 5] = [0.01, -0.02, 0.015]  # near the centre: never a sampled centre in the release
+    with torch.no_grad():
+        got = net(torch.from_numpy(patches.astype(np.float32))).numpy()
+    st = {k: v.double().numpy() for k, v in state.items()}
+    want = np.array([_naive_gedi(p, st) for p in patches])
+    assert got.shape == want.shape == (2, 32)
+    np.testing.assert_allclose(got, want, atol=2e-5)

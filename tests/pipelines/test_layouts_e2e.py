@@ -89,8 +89,10 @@ def test_bench_every_layout(like_root, shared, name, capsys):
         assert r.data.metrics["n_estimates"] > 0 and r.data.tags["dataset"] == name
         assert ("AR" in r.data.metrics) == (name not in NO_GT)
     if name not in NO_GT:  # the oracle's masks give real poses (not only a number in range)
+        # measured 2026-12-18 (image (1, 0), FAST settings): AR 0.627 (ITODD, gray) to 1.0 (HANDAL), 0.8 for
+        # most; the image has 5 targets, one of them lost costs 0.2: the floor allows that below ITODD's
         oracle = next(r for r in children if r.data.tags["ensemble"] == "oracle")
-        assert oracle.data.metrics["AR"] > 0.3
+        assert oracle.data.metrics["AR"] >= 0.4
 
 
 @pytest.mark.timeout(300)

@@ -232,7 +232,9 @@ def test_freezev2_accurate_end_to_end_tiny(tiny_synth_root, tmp_path):
     run = run_benchmark(opts)
     (res,) = run.results
     assert not res.failed and res.n_images == 3 and res.n_estimates >= 6
-    assert res.metrics["AR_MSSD"] >= 0.6, res.metrics
+    # measured 2026-12-18 (tiny synthetic preset seed 0, these settings): AR_MSSD 1.000 over the 3 images'
+    # 15 targets; the floor allows two targets lost entirely (1 - 2/15 = 0.867)
+    assert res.metrics["AR_MSSD"] >= 0.85, res.metrics
     refined = [k for k, m in run.metas.items() if m.get("stage") == "refinement" and m.get("ok")
                and not m.get("skipped")]
     poses = [RefinedPose.from_arrays(Cache(opts.cache_dir).arrays(k)) for k in refined]

@@ -76,7 +76,8 @@ def test_bench_every_layout(like_root, shared, name, capsys):
             assert not evaluation.exists()
         else:
             ev = json.loads(evaluation.read_text())
-            assert 0.0 <= ev["AR"] <= 1.0 and "AR_VSD" in ev
+            # BOP19: AR is the mean of AR_VSD, AR_MSSD and AR_MSPD (VSD with this layout's delta)
+            assert ev["AR"] == pytest.approx((ev["AR_VSD"] + ev["AR_MSSD"] + ev["AR_MSPD"]) / 3, abs=1e-12)
     skipped = [ln for ln in out.splitlines() if ln.startswith("evaluation skipped")]
     if name in NO_GT:
         assert len(skipped) == 1 and "no ground truth" in skipped[0] and "scene_gt.json" in skipped[0]
@@ -88,8 +89,10 @@ def test_bench_every_layout(like_root, shared, name, capsys):
         assert r.data.metrics["n_estimates"] > 0 and r.data.tags["dataset"] == name
         assert ("AR" in r.data.metrics) == (name not in NO_GT)
     if name not in NO_GT:  # the oracle's masks give real poses (not only a number in range)
+        # measured 2026-12-18 (image (1, 0), FAST settings): AR 0.627 (ITODD, gray) to 1.0 (HANDAL), 0.8 for
+        # most; the image has 5 targets, one of them lost costs 0.2: the floor allows that below ITODD's
         oracle = next(r for r in children if r.data.tags["ensemble"] == "oracle")
-        assert oracle.data.metrics["AR"] > 0.3
+        assert oracle.data.metrics["AR"] >= 0.4
 
 
 @pytest.mark.timeout(300)

@@ -24,7 +24,7 @@ Options (environment): ``BENCH_STAGES_IMAGES`` (images for the per-stage timing,
 ``BENCH_STAGES_SEGMENTER`` (default ``oracle``), ``BENCH_STAGES_SEED`` (the run seed, from which every candidate's
 RANSAC seed is derived as in the DAG; default the preset's ``seed``: rerun with other seeds to measure the seed
 noise), ``BENCH_STAGES_SET`` (``key=value`` overrides as ``bopbench run --set``, separated by spaces, applied to
-every preset, e.g. ``refinement.icp_relative_change=1e-6 refinement.icp_source_stride=1``: the paper's ICP).
+every preset, e.g. ``refinement.icp_relative_change=1e-6 refinement.icp_source_stride=1``: Open3D's default tolerance, every source point).
 ``BENCH_STAGES_DENSE_IMAGES=0`` skips the sparse-vs-dense comparison. Query features are cached as .npz beside
 the dataset (keyed by the query config), so a rerun measures the online stages only.
 """

@@ -49,7 +49,6 @@ SCORE_KEYS = ("AP", "AP50", "AP75", "AP_small", "AP_medium", "AP_large",
               "AR1", "AR10", "AR100", "AR_small", "AR_medium", "AR_large")
 """The toolkit's names of COCOeval's 12 stats, in their order."""
 TIME_KEY = "average_time_per_image"
-DEFAULT_TARGETS_FILE = "test_targets_bop19.json"
 
 
 def scores_file_name(ann_type: str, bbox_type: str = "amodal") -> str:
@@ -267,7 +266,9 @@ def evaluate_coco(ds, detections: Path | str, task: str = "segmentation", bbox_t
     path = Path(detections)
     results = read_coco_results(path, ann_type)
     check_results(path, results, ds.obj_ids, image_size(ds), ann_type)
-    images = target_images(parse_targets(ds.path / (targets_filename or DEFAULT_TARGETS_FILE), bop24=True))
+    # the toolkit's eval_bop22_coco.py reads the BOP19 targets file by default
+    targets = ds.path / targets_filename if targets_filename else ds.targets_file("localization")
+    images = target_images(parse_targets(targets, bop24=True))
     gt_scenes = [(s, scene_gt_coco(ds, s, bbox_type, im_ids=list(images[s]))) for s in images]
     gt, merged = merged_inputs(gt_scenes, images, results, ann_type)
     _check_images(path, gt, merged)

@@ -749,18 +749,29 @@ def main(argv: list[str] | None = None, console: bool = False) -> int:
         return getattr(exc, "exit_status", 130)
 
 
+_STOPPABLE_RAN: list = []  # non-empty once a stoppable command ran as the console command
+
+
 def _stoppable(args, console: bool) -> int:
     """A command whose work SIGINT / SIGTERM stop at its next safe point (130 / 143)."""
     from bopbench.pipelines import interrupts
 
+    if console:
+        _STOPPABLE_RAN.append(args.command)
     return interrupts.run_stoppable(lambda: COMMANDS[args.command](args), f"bopbench {args.command}",
                                     exit_after=console)
 
 
 def console_main() -> None:
-    """Entry point of the ``bopbench`` console script: :func:`main`, and the process ends with it (a
-    signal after the work, while the interpreter shuts down, still exits 130 / 143)."""
-    sys.exit(main(console=True))
+    """Entry point of the ``bopbench`` console script: :func:`main`, then the process ends with its
+    status; for ``run``, ``bench`` and ``track`` a signal that came after the work still gives 130 /
+    143 (:func:`bopbench.pipelines.interrupts.exit_process`)."""
+    status = main(console=True)
+    if _STOPPABLE_RAN:
+        from bopbench.pipelines import interrupts
+
+        interrupts.exit_process(status)
+    sys.exit(status)
 
 
 if __name__ == "__main__":

@@ -51,21 +51,13 @@ def _record(signum, frame) -> None:
     _requested.append(signum)
 
 
-def _exit_now(signum, frame) -> None:
-    """After the work: nothing is left to save, so a signal ends the process at once, with its status."""
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    os._exit(128 + signum)
-
-
 @contextlib.contextmanager
 def stop_on_signals(exit_after: bool = False):
     """Within the block, SIGINT and SIGTERM only record a stop request (see the module doc). After
-    it the previous handlers come back, or, with ``exit_after`` (a process that ends when the block
-    does: the console command), handlers that end the process at once with 128 + the signal, so a
-    signal during the interpreter's shutdown gives that status too, without a traceback. Outside the
-    main thread (where handlers cannot be set) the block runs unchanged."""
+    it the previous handlers come back and the record is cleared, or, with ``exit_after`` (a process
+    that ends when the block does: the console command, which then calls :func:`exit_process`), the
+    recording handlers stay. Outside the main thread (where handlers cannot be set) the block runs
+    unchanged."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
@@ -74,9 +66,26 @@ def stop_on_signals(exit_after: bool = False):
     try:
         yield
     finally:
-        for s, h in previous.items():
-            signal.signal(s, _exit_now if exit_after else h)
-        _requested.clear()
+        if not exit_after:
+            for s, h in previous.items():
+                signal.signal(s, h)
+            _requested.clear()
+
+
+def exit_process(status: int) -> None:
+    """End this process now with ``status``, or 128 + the signal if one was recorded meanwhile.
+
+    After :func:`run_stoppable` with ``exit_after`` everything is written and closed; ending with
+    ``os._exit`` (standard streams and logging flushed) leaves no interpreter shutdown in which a
+    late signal, with Python's handlers already gone, would kill the process with no status of ours."""
+    import logging
+
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    signum = requested()
+    os._exit(128 + signum if signum is not None else int(status))
 
 
 def run_stoppable(work: Callable[[], int], label: str, exit_after: bool = False) -> int:

@@ -21,10 +21,10 @@ def pin_threads() -> None:
     point reductions happen in the same order everywhere, so the threaded scheduler, a
     LocalCluster and a remote cluster write bit-identical CSVs.
     """
-    if _pinned:
+    if _pinned.get("done"):  # set last: a node never runs while another is still pinning
         return
     with _pin_lock:
-        if _pinned:
+        if _pinned.get("done"):
             return
         import torch
         from threadpoolctl import threadpool_limits
@@ -39,15 +39,17 @@ def pin_threads() -> None:
             o3d.utility.set_max_threads(1)
         except (ImportError, AttributeError):
             pass
+        _pinned["done"] = True
 
 
 def unpin_threads() -> None:
     """Undo :func:`pin_threads` in this process (the driver, after a threaded run)."""
     with _pin_lock:
-        if not _pinned:
+        if not _pinned.get("done"):
             return
         import torch
 
+        _pinned.pop("done")
         torch.set_num_threads(int(_pinned.pop("torch")))
         _pinned.pop("limits").restore_original_limits()
         if "open3d" in _pinned:

@@ -61,10 +61,17 @@ def test_parent_and_child_runs_with_the_schema(real_ref):
 
 
 def test_stage_seconds_account_for_pose_wall_time(real_ref):
-    """Cold, one thread: the seconds of the pose-stage nodes sum to their measured wall time (10 %)."""
+    """Cold, one thread: the seconds of the pose-stage nodes account for their measured wall time.
+
+    With one thread the nodes run one after the other, so their seconds cannot exceed the wall time;
+    what is left is the scheduler's dispatch and the cache writes between nodes: 5-15 % of it on the
+    2-core machine with the suite's two workers side by side (2026-12-18), more under other load. A
+    node that stopped counting a part of its work (the visual backbone, ICP) would fall below 75 %.
+    """
     run = real_ref.run
     node_sec = sum(m["seconds"] for m in run.metas.values() if m["stage"] in ONLINE and m["ran"])
-    assert node_sec == pytest.approx(run.wall_seconds["online"], rel=0.10)
+    wall = run.wall_seconds["online"]
+    assert 0.75 * wall <= node_sec <= 1.02 * wall, (node_sec, wall)
     # per ensemble: the per-image stage seconds are its nodes' seconds (shared nodes count in both)
     for r in run.results:
         per_image = sum(r.metrics[f"sec_per_image_{s}"] for s in ONLINE) * r.n_images

@@ -31,7 +31,7 @@ SCRIPT = textwrap.dedent("""
     from pathlib import Path
     from toy_stages import ToyStages
     from bopbench.pipelines.config import build_config
-    from bopbench.pipelines.interrupts import run_stoppable
+    from bopbench.pipelines.interrupts import exit_process, run_stoppable
     from bopbench.pipelines.run import RunOptions, run_benchmark
 
 
@@ -48,7 +48,7 @@ SCRIPT = textwrap.dedent("""
 
     if __name__ == "__main__":  # LocalCluster workers import this file again
         os.environ["TOY_SLEEP"] = "0.15"  # each online node (the workers inherit it)
-        sys.exit(run_stoppable(work, "killed.py", exit_after=True))  # as the console command
+        exit_process(run_stoppable(work, "killed.py", exit_after=True))  # as the console command does
 """)
 N_DELAYS = 16  # threaded scheduler
 N_DELAYS_CLUSTER = 4

@@ -132,8 +132,14 @@ def _digests(cpu: str) -> tuple[str, str]:
 def test_same_bits_under_emulated_cpus():
     """The same bits natively and with numpy's SIMD, OpenBLAS's kernels, torch's and numba's targets
     brought down to the x86-64 baseline, where numpy's own product through OpenBLAS changes."""
+    import os
+
     exact, blas = _digests("native")
+    # where this process already runs under an OpenBLAS core type (a machine that needs one, or the suite
+    # run under an emulated CPU), the emulations keep it, and numpy's product cannot change
+    blas_emulated = not os.environ.get("OPENBLAS_CORETYPE")
     for cpu in ("openblas-prescott", "x86-64-baseline"):
         exact_cpu, blas_cpu = _digests(cpu)
         assert exact_cpu == exact, cpu
-        assert blas_cpu != blas, f"{cpu}: the emulation changed nothing in OpenBLAS; it tests nothing here"
+        if blas_emulated:
+            assert blas_cpu != blas, f"{cpu}: the emulation changed nothing in OpenBLAS; it tests nothing here"

@@ -2,7 +2,7 @@
 subprocesses) on the tiny synthetic dataset with randomly perturbed GT poses.
 
 Runs when BOP_TOOLKIT_DIR / BOP_TOOLKIT_PYTHON point at a toolkit checkout taught the 'synth'
-dataset (see README, "Evaluation"); skipped otherwise, with the reason.
+dataset (see docs/evaluation.md); skipped otherwise, with the reason.
 """
 from __future__ import annotations
 

@@ -1,7 +1,7 @@
 """Known answers of the official BOP toolkit: the inputs and the recorder.
 
 The toolkit cannot be installed in CI (it is not on the package registry), so its outputs for
-fixed inputs are recorded once where it is set up (see README, "Evaluation") into the folder
+fixed inputs are recorded once where it is set up (see docs/evaluation.md) into the folder
 ``toolkit_answers/`` beside this file: ``answers.json`` (the toolkit's commit, the cases, the
 digests of the datasets), ``results/`` (the results CSVs the toolkit scored, stored as they were)
 and ``toolkit/<case>/<task>/`` (the scores files the toolkit wrote, byte for byte). The known-answer

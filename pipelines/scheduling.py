@@ -165,13 +165,17 @@ class Executor:
         checks for a stop request every :data:`POLL_S` seconds. On a stop the scheduler submits no
         more nodes (its next callback raises) and the running ones finish."""
         import queue
+        from concurrent.futures import ThreadPoolExecutor
 
         import dask.threaded
         from dask.callbacks import Callback
+        from dask.system import CPU_COUNT
 
         finished: queue.Queue = queue.Queue()
         box: dict = {}
         stop = threading.Event()
+        # our own pool (dask's default size), so that a stop waits for the running nodes' cache writes
+        pool = ThreadPoolExecutor(self.threads or CPU_COUNT, thread_name_prefix="bopbench-node")
 
         def posttask(key, result, dsk, state, worker_id):
             if stop.is_set():
@@ -181,7 +185,7 @@ class Executor:
         def schedule():
             try:
                 with Callback(posttask=posttask):
-                    box["results"] = dask.threaded.get(graph, keys, num_workers=self.threads)
+                    box["results"] = dask.threaded.get(graph, keys, pool=pool)
             except BaseException as exc:  # handed to the calling thread
                 box["error"] = exc
             finally:
@@ -202,6 +206,9 @@ class Executor:
         except BaseException:
             stop.set()
             raise
+        finally:  # on a stop: no node starts any more, the running ones finish (and write their entries)
+            worker.join()
+            pool.shutdown(wait=True, cancel_futures=True)
         if "error" in box:
             raise box["error"]
         return dict(zip(keys, box["results"]))

@@ -11,6 +11,18 @@ import threading
 
 _pin_lock = threading.Lock()
 _pinned: dict[str, object] = {}
+_thread = threading.local()  # OpenMP's thread count is a setting of each calling thread
+
+
+def _pin_openmp_here() -> None:
+    """OpenMP regions started from this thread (Open3D's ICP and neighbour searches share torch's
+    libgomp) run on one thread: ``omp_set_num_threads`` sets only the calling thread's count, so
+    every thread that runs nodes sets its own, or its reductions run in another order (a node of the
+    threaded scheduler's second thread moved a score by 1e-11)."""
+    if getattr(_thread, "omp", None) is None:
+        from threadpoolctl import threadpool_limits
+
+        _thread.omp = threadpool_limits(limits=1, user_api="openmp")
 
 
 def pin_threads() -> None:
@@ -21,6 +33,7 @@ def pin_threads() -> None:
     point reductions happen in the same order everywhere, so the threaded scheduler, a
     LocalCluster and a remote cluster write bit-identical CSVs.
     """
+    _pin_openmp_here()
     if _pinned.get("done"):  # set last: a node never runs while another is still pinning
         return
     with _pin_lock:
@@ -43,7 +56,12 @@ def pin_threads() -> None:
 
 
 def unpin_threads() -> None:
-    """Undo :func:`pin_threads` in this process (the driver, after a threaded run)."""
+    """Undo :func:`pin_threads` in this process (the driver, after a threaded run; the scheduler's
+    threads, whose OpenMP counts were pinned, end with it)."""
+    omp = getattr(_thread, "omp", None)
+    if omp is not None:  # nodes ran in this thread (the in-memory executor)
+        omp.restore_original_limits()
+        _thread.omp = None
     with _pin_lock:
         if not _pinned.get("done"):
             return

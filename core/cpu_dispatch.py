@@ -20,7 +20,7 @@ _OPENCV_ABOVE_SSE2 = "AVX512_SKX,AVX512_COMMON,AVX2,FMA3,AVX,POPCNT,SSE4_2,SSE4_
 # name -> environment variables. "native" sets nothing.
 EMULATED_CPUS: dict[str, dict[str, str]] = {
     "native": {},
-    # what the issue that found the dataset's CPU dependence reproduced it with: OpenBLAS's SSE3 kernels alone
+    # OpenBLAS's SSE3 kernels alone: what changed the generator's pose files before it used core.exactmath
     "openblas-prescott": {"OPENBLAS_CORETYPE": "Prescott"},
     # an AVX2 machine (Haswell to Zen 4 without AVX-512): numpy's X86_V3 loops, OpenBLAS's Haswell kernels
     "x86-64-v3": {"NPY_DISABLE_CPU_FEATURES": _NPY_ABOVE_V3, "OPENBLAS_CORETYPE": "Haswell",

@@ -103,6 +103,10 @@ class Executor:
         return f"threaded:{self.threads or 'auto'}"
 
     def __enter__(self) -> "Executor":
+        if self.workers is None and self.scheduler is None:
+            from bopbench.pipelines.threads import pin_threads
+
+            pin_threads()  # from this thread, before the node threads (see pin_threads)
         if self.workers is not None or self.scheduler is not None:
             from distributed import Client, LocalCluster
 

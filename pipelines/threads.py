@@ -25,6 +25,23 @@ def _pin_openmp_here() -> None:
         _thread.omp = threadpool_limits(limits=1, user_api="openmp")
 
 
+def _load_blas_libraries() -> None:
+    """Load every BLAS the stages call before the limits are set: threadpoolctl limits only the
+    libraries loaded at that moment, and SciPy brings its own OpenBLAS (numpy's is another one), which
+    it loads on the first ``scipy.linalg`` import; loaded later, it would keep its default threads."""
+    import scipy.linalg  # noqa: F401
+    import torch  # noqa: F401  (its libgomp)
+
+
+def unpinned_libraries() -> list[str]:
+    """The thread-pool libraries of this process that do not run one thread, seen from the calling
+    thread (OpenMP's count is the calling thread's), as ``"<file> (<n> threads)"``."""
+    from threadpoolctl import threadpool_info
+
+    return [f"{info['filepath']} ({info['num_threads']} threads)" for info in threadpool_info()
+            if info["num_threads"] != 1]
+
+
 def pin_threads() -> None:
     """Run the stages single-threaded inside (torch intra-op, BLAS, OpenMP, Open3D's TBB), once per process.
 
@@ -32,6 +49,12 @@ def pin_threads() -> None:
     side), and results do not depend on the scheduler: with one library thread the floating
     point reductions happen in the same order everywhere, so the threaded scheduler, a
     LocalCluster and a remote cluster write bit-identical CSVs.
+
+    The first call of a process should come from its main thread, as the threaded scheduler
+    does before it starts its node threads: OpenBLAS (0.3.30 and 0.3.31 measured) ignores
+    ``openblas_set_num_threads`` from another thread once the main thread has set the count, so a
+    second run in one process would otherwise run BLAS on every core and move scores by 1e-10.
+    The limits are checked once set; a library left on more threads raises :class:`RuntimeError`.
     """
     _pin_openmp_here()
     if _pinned.get("done"):  # set last: a node never runs while another is still pinning
@@ -42,9 +65,17 @@ def pin_threads() -> None:
         import torch
         from threadpoolctl import threadpool_limits
 
+        _load_blas_libraries()
         _pinned["torch"] = torch.get_num_threads()
         torch.set_num_threads(1)
         _pinned["limits"] = threadpool_limits(limits=1)
+        left = unpinned_libraries()
+        if left:
+            _pinned.pop("limits").restore_original_limits()
+            torch.set_num_threads(int(_pinned.pop("torch")))
+            raise RuntimeError(f"could not limit {', '.join(left)} to one thread from thread "
+                               f"{threading.current_thread().name!r}: pin the threads first from the "
+                               "main thread (bopbench.pipelines.threads.pin_threads)")
         try:  # Open3D's TBB reductions (ICP) otherwise depend on how TBB splits the work
             import open3d as o3d
 

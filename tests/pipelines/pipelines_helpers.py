@@ -22,18 +22,6 @@ def poses(path: Path) -> list[tuple]:
                   for e in read_results_csv(path))
 
 
-def assert_same_poses(got: list[tuple], want: list[tuple], rel: float = 1e-9) -> None:
-    """The same rows (image, object, order) with scores, R and t equal to ``rel`` or 1e-9 absolute: a
-    run of one ensemble and a run of several that share its nodes may differ in the last bits of a
-    score (1.1e-11 absolute on a score of 0.0014 measured on 2026-12-18, the tiny preset's image
-    (1, 0)), which is not what the caller checks."""
-    import numpy as np
-
-    assert [g[:3] for g in got] == [w[:3] for w in want]
-    for g, w in zip(got, want):
-        np.testing.assert_allclose(np.r_[g[3], g[4], g[5]], np.r_[w[3], w[4], w[5]], rtol=rel, atol=1e-9)
-
-
 def copy_cache(src: Path, dst: Path, stages: tuple[str, ...] | None = None) -> Path:
     """Copy a cache folder (or only some stages' entries) so that a test can change it."""
     dst.mkdir(parents=True, exist_ok=True)

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from pipelines_helpers import FAST, LIMIT, ONLINE, assert_same_poses, copy_cache, entries, poses, ran
+from pipelines_helpers import FAST, LIMIT, ONLINE, copy_cache, entries, poses, ran
 
 from bopbench.pipelines.cli import main
 from bopbench.pipelines.config import build_config
@@ -190,7 +190,7 @@ def test_killed_run_resumes_with_the_same_csv(real_ref, tmp_path):
     finally:
         run_mod.run_benchmark = orig
     resumed = captured["run"]
-    assert_same_poses(poses(resumed.results[0].csv_path), real_ref.poses["tight"])
+    assert poses(resumed.results[0].csv_path) == real_ref.poses["tight"]
     after = entries(cache)
     r = ran(resumed)
     for stage in ("ingestion", "query_caching", *ONLINE):
@@ -222,7 +222,7 @@ def test_bad_image_recorded_run_goes_on(real_ref, tmp_path, capsys):
     assert list(failures) == [f"{scene_id}/{im_id}"] and "depth" in failures[f"{scene_id}/{im_id}"].lower()
     got = poses(out / "freezev2-tight_synth-test.csv")
     assert got and {e[:2] for e in got} == {(1, 0)}  # the other image went on to the CSV and the evaluation
-    assert_same_poses(got, [e for e in real_ref.poses["tight"] if e[:2] == (1, 0)])  # its rows as in the good dataset
+    assert got == [e for e in real_ref.poses["tight"] if e[:2] == (1, 0)]  # its rows as in the good dataset
     # the failed image is scored as no estimates (its instances missed), not dropped from the evaluation
     from bopbench.datasets.results import read_results_csv
     from bopbench.evaluation import evaluate

@@ -36,35 +36,50 @@ def ensemble_mask_scores(ensemble: tuple[str, ...], cands_by_image: dict, gt_by_
 
 
 def loss_metrics(loss: dict) -> dict[str, float]:
-    """The tracked metrics of an evaluation's ``"loss_classes"`` entry (shares, counts, mask ceiling)."""
+    """The tracked metrics of an evaluation's ``"loss_classes"`` entry: shares and counts of the classes
+    (``wrong_pose`` = the sum of its four), the mask ceiling, and per segmenter its share of the final
+    poses that are correct (``correct_share_<segmenter>``, ``correct_n_<segmenter>``)."""
     out = {f"loss_share_{k}": float(v) for k, v in loss["shares"].items()}
     out.update({f"loss_n_{k}": float(v) for k, v in loss["counts"].items()})
+    n = loss["n_targets"]
+    out.update(loss_n_wrong_pose=float(loss["wrong_pose"]), loss_share_wrong_pose=loss["wrong_pose"] / n if n else 0.0)
     out["mask_ceiling"] = float(loss["mask_ceiling"])
+    for s, v in loss.get("pose_sources", {}).items():
+        out.update({f"correct_share_{s}": float(v["correct_share"]), f"correct_n_{s}": float(v["correct"])})
     return out
 
 
-def _loss_classes(ds, res, cands_by_image: dict, gt_by_scene: dict) -> dict | None:
-    """The ensemble's loss classes (BOP19 localization with MSSD only), None otherwise."""
+def _loss_classes(ds, res, cands_by_image: dict, gt_by_scene: dict, cache, stages) -> dict | None:
+    """The ensemble's loss classes (BOP19 localization with MSSD only), None otherwise; the evaluator's
+    own count of correct targets at the threshold is kept beside them (``correct_evaluator``)."""
+    import numpy as np
+
     from bopbench.evaluation.image_matches import Bop19Matches, load_matches
-    from bopbench.evaluation.loss_classes import good_mask_counts, loss_classes
+    from bopbench.evaluation.loss_classes import CORRECT_MSSD_TH
     from bopbench.pipelines.run import MATCHES_FILE
+    from bopbench.pipelines.stage_records import ensemble_loss_classes
 
     path = res.out_dir / MATCHES_FILE
     matches = load_matches(path) if path.is_file() else None
-    if not isinstance(matches, Bop19Matches) or "mssd" not in matches.tp:
+    if not isinstance(matches, Bop19Matches) or "mssd" not in matches.tp or cache is None:
         return None
-    return loss_classes(matches, good_mask_counts(ds, gt_by_scene, cands_by_image, ds.targets_bop19()))
+    loss = ensemble_loss_classes(ds, res, cache, stages, cands_by_image, gt_by_scene, matches.image_keys)
+    col = int(np.flatnonzero(np.isclose(np.arange(1, 11) * 0.05, CORRECT_MSSD_TH))[0])
+    loss["correct_evaluator"] = int(matches.tp["mssd"][:, :, col].sum())
+    return loss
 
 
-def score_masks_into(ds, res, cands_by_image: dict, gt_by_scene: dict, n_boot: int, seed: int) -> None:
+def score_masks_into(ds, res, cands_by_image: dict, gt_by_scene: dict, n_boot: int, seed: int, cache=None,
+                     stages=None) -> None:
     """Add the mask scores and the loss classes to an evaluated
     :class:`~bopbench.pipelines.run.EnsembleResult` (its evaluation.json rewritten, its metrics
-    updated); a failure is recorded in ``res.errors``."""
+    updated); a failure is recorded in ``res.errors``. ``cache`` and ``stages`` (the run's cache and
+    stage set) give the stages' records the loss classes read; without them there are none."""
     from bopbench.core.digest import json_safe
 
     try:
         seg = json_safe(ensemble_mask_scores(res.ensemble, cands_by_image, gt_by_scene, n_boot, seed))
-        loss = json_safe(_loss_classes(ds, res, cands_by_image, gt_by_scene))
+        loss = json_safe(_loss_classes(ds, res, cands_by_image, gt_by_scene, cache, stages))
     except Exception as exc:  # the poses' evaluation is on disk: report, do not lose it
         res.errors.append(f"mask scoring failed: {type(exc).__name__}: {exc}")
         return

@@ -483,7 +483,8 @@ def _score_masks(r: EnsembleResult, cands_by_image: dict, ds, opts: RunOptions, 
 
     if "gt" not in gt_coco:
         gt_coco["gt"] = targets_gt_coco(ds, opts.cache_dir)
-    score_masks_into(ds, r, cands_by_image, gt_coco["gt"], SEG_BOOTSTRAP if opts.bootstrap else 0, opts.bootstrap_seed)
+    score_masks_into(ds, r, cands_by_image, gt_coco["gt"], SEG_BOOTSTRAP if opts.bootstrap else 0, opts.bootstrap_seed,
+                     Cache(opts.cache_dir), opts.stages)  # the stages' records: the loss classes
 
 
 def _child_run(opts, ds, ens, label_cfg) -> tuple[str, str, dict, dict]:

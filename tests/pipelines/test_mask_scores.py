@@ -57,13 +57,24 @@ def test_compare_shows_both_segap(real_ref, capsys):
 
 def test_loss_classes_add_up_to_the_targets(real_ref):
     from bopbench.evaluation.image_matches import load_matches
+    from bopbench.evaluation.loss_classes import CLASSES, ensemble_gain
 
+    by = {}
     for r in real_ref.run.results:
-        loss = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
+        loss = by[r.label] = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
         n = int(load_matches(r.out_dir / "matches.npz").n_targets.sum())
-        assert sum(loss["counts"].values()) == loss["n_targets"] == n
+        assert set(loss["counts"]) == set(CLASSES)
+        assert sum(loss["counts"].values()) == loss["n_targets"] == n == len(loss["targets"]["rows"])
         assert sum(sum(c.values()) for c in loss["per_object"].values()) == n
+        assert loss["counts"]["correct"] == loss["correct_evaluator"]  # per instance = the evaluator's count
         assert r.metrics["mask_ceiling"] == loss["mask_ceiling"] >= loss["shares"]["correct"]
+        assert r.metrics["loss_n_wrong_pose"] == sum(loss["counts"][k] for k in ("nms", "selection", "refinement",
+                                                                                "coarse"))
+        src = loss["pose_sources"]
+        assert sum(v["correct"] for v in src.values()) == loss["counts"]["correct"]
+        assert all(r.metrics[f"correct_share_{s}"] == v["correct_share"] for s, v in src.items())
+    gain = ensemble_gain(by["tight"], by["tight+bloated"])
+    assert gain["net"] == by["tight+bloated"]["counts"]["correct"] - by["tight"]["counts"]["correct"]
 
 
 def _rows(path):

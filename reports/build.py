@@ -202,6 +202,7 @@ def _recall_section(x: _ReportInputs) -> Section:
 def _segmentation_section(x: _ReportInputs) -> Section | None:
     """The masks' AP against the poses' AR, and the loss classes per ensemble (runs that scored their masks)."""
     from bopbench.reports import segmentation as seg_mod
+    from bopbench.reports.seg_details import details_html as seg_details_html
 
     points = seg_mod.segmentation_points(x.runs)
     if not points:
@@ -212,8 +213,12 @@ def _segmentation_section(x: _ReportInputs) -> Section | None:
         "Left: each run's mask AP (BOP22 segmentation AP of its ensemble's masks as ingested) against its pose "
         "AR, both with their 95% bootstrap intervals over the images. Right: the share of the BOP19 targets "
         "posed correctly (MSSD &lt; 0.2·diameter), lost to a wrong pose from a good mask (IoU ≥ 0.5), or "
-        "lost for want of a good mask; correct + wrong pose is the mask ceiling.",
-        figure_html(seg_mod.segmentation_figure(points), "fig-segmentation"), "figures/segmentation.png")
+        "lost for want of a good mask; correct + wrong pose is the mask ceiling. A wrong pose is split by the "
+        "stage that lost it: NMS (a good mask's refined pose was right), refinement (the refined coarse "
+        "hypothesis was right), selection (another coarse hypothesis was right), coarse (none was).",
+        figure_html(seg_mod.segmentation_figure(points), "fig-segmentation")
+        + seg_details_html([r for r in x.runs if "segAP" in r.metrics], x.tracking_uri, x.dataset_root, x.ov_dir,
+                           x.data), "figures/segmentation.png")
     x.data["segmentation"] = [{"label": p.label, "segAP": p.seg_ap, "AR": p.ar, "shares": p.shares,
                                "mask_ceiling": p.mask_ceiling} for p in points]
     return section

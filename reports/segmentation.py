@@ -3,7 +3,9 @@ loses its targets.
 
 Read from the tracked metrics of each child run (:mod:`bopbench.pipelines.mask_scores` logs them):
 ``segAP`` with ``segAP_ci_low`` / ``_ci_high``, ``AR`` with its interval, and the loss-class shares
-``loss_share_correct`` / ``_wrong_pose`` / ``_no_mask`` with ``mask_ceiling``.
+``loss_share_<class>`` (:data:`LOSS_CLASSES`; a run without the split of the wrong poses shows
+``wrong_pose`` whole) with ``mask_ceiling``. Pose sources, gains of an added segmenter and the overlays
+of the classes: :mod:`bopbench.reports.seg_details`.
 """
 from __future__ import annotations
 
@@ -12,8 +14,18 @@ from pathlib import Path
 
 from bopbench.reports.palette import ensemble_colors
 
-LOSS_CLASSES = ("correct", "wrong_pose", "no_mask")
-LOSS_COLORS = {"correct": "#009E73", "wrong_pose": "#E69F00", "no_mask": "#D55E00"}
+LOSS_CLASSES = ("correct", "nms", "selection", "refinement", "coarse", "no_mask")
+"""The classes of :mod:`bopbench.evaluation.loss_classes`, in bar order."""
+_UNSPLIT = ("correct", "wrong_pose", "no_mask")
+_BARS = ("correct", "nms", "selection", "refinement", "coarse", "wrong_pose", "no_mask")
+LOSS_COLORS = {"correct": "#009E73", "nms": "#56B4E9", "selection": "#0072B2", "refinement": "#CC79A7",
+               "coarse": "#E69F00", "wrong_pose": "#E69F00", "no_mask": "#D55E00"}
+
+
+def class_label(k: str) -> str:
+    """The legend name of a loss class (``nms`` -> ``wrong pose: NMS``)."""
+    return {"nms": "wrong pose: NMS", "selection": "wrong pose: selection", "refinement": "wrong pose: refinement",
+            "coarse": "wrong pose: coarse"}.get(k, k.replace("_", " "))
 
 
 @dataclass(frozen=True)
@@ -37,7 +49,8 @@ def segmentation_points(runs) -> list[SegPoint]:
         m = r.metrics
         if "segAP" not in m:
             continue
-        shares = {k: m[f"loss_share_{k}"] for k in LOSS_CLASSES if f"loss_share_{k}" in m}
+        names = LOSS_CLASSES if "loss_share_nms" in m else _UNSPLIT
+        shares = {k: m[f"loss_share_{k}"] for k in names if f"loss_share_{k}" in m}
         out.append(SegPoint(f"{r.dataset} · {r.ensemble} · {r.config}", r.ensemble, m["segAP"],
                             (m.get("segAP_ci_low"), m.get("segAP_ci_high")), m.get("AR"),
                             (m.get("AR_ci_low"), m.get("AR_ci_high")), shares, m.get("mask_ceiling")))
@@ -64,9 +77,9 @@ def segmentation_figure(points: list[SegPoint]):
                                  error_y=dict(type="data", symmetric=False, array=[ey[1]], arrayminus=[ey[0]])),
                       row=1, col=1)
     with_loss = [p for p in points if p.shares]
-    for k in LOSS_CLASSES:
+    for k in (c for c in _BARS if any(c in p.shares for p in with_loss)):
         fig.add_trace(go.Bar(y=[p.label for p in with_loss], x=[p.shares.get(k, 0.0) for p in with_loss],
-                             orientation="h", name=k.replace("_", " "), marker_color=LOSS_COLORS[k]), row=1, col=2)
+                             orientation="h", name=class_label(k), marker_color=LOSS_COLORS[k]), row=1, col=2)
     fig.update_layout(barmode="stack", height=max(360, 40 * len(with_loss) + 160), margin=dict(l=40, r=20, t=50, b=40))
     fig.update_xaxes(title_text="segAP (mask AP, BOP22)", row=1, col=1)
     fig.update_yaxes(title_text="AR (BOP19)", row=1, col=1)
@@ -92,9 +105,9 @@ def segmentation_png(points: list[SegPoint], path: Path) -> Path:
     a.legend(fontsize=7)
     with_loss = [p for p in points if p.shares]
     left = [0.0] * len(with_loss)
-    for k in LOSS_CLASSES:
+    for k in (c for c in _BARS if any(c in p.shares for p in with_loss)):
         vals = [p.shares.get(k, 0.0) for p in with_loss]
-        b.barh([p.label for p in with_loss], vals, left=left, color=LOSS_COLORS[k], label=k.replace("_", " "))
+        b.barh([p.label for p in with_loss], vals, left=left, color=LOSS_COLORS[k], label=class_label(k))
         left = [x + v for x, v in zip(left, vals)]
     b.set_xlim(0, 1)
     b.set_xlabel("share of the targets")

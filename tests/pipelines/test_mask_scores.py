@@ -112,3 +112,24 @@ def test_provenance_stable_across_schedulers_and_cache_reruns(real_ref, tmp_path
                                    cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / name / "cache", stages), **kw)
         run = run_benchmark(opts)
         assert provenance_path(run.results[0].csv_path).read_bytes() == want, name
+
+
+def test_report_shows_sources_gains_and_class_overlays(real_ref, synth_root, tmp_path):
+    import re
+
+    from bopbench.evaluation.loss_classes import ensemble_gain
+    from bopbench.reports.build import build_report
+
+    page = build_report(real_ref.uri, "t", out_dir=tmp_path / "report", dataset_root=synth_root,
+                        n_overlays=1).read_text()
+    data = json.loads(re.search(r'id="bopbench-data">(.*?)</script>', page).group(1))["segmentation_details"]
+    by = {r.label: r for r in real_ref.run.results}
+    union = by["tight+bloated"]
+    assert [row[1:] for row in data["pose_sources"]] == [
+        [s, union.metrics[f"pose_share_{s}"], union.metrics[f"correct_share_{s}"]] for s in ("tight", "bloated")]
+    loss = {k: json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"] for k, r in by.items()}
+    want = ensemble_gain(loss["tight"], loss["tight+bloated"])
+    assert [{k: g[k] for k in want} for g in data["gains"]] == [want]
+    present = {c for v in loss.values() for c in v["counts"] if v["counts"][c]}
+    assert {o["class"] for o in data["overlays"]} == present  # each class that occurs is drawn
+    assert all((tmp_path / "report" / "overlays" / o["png"]).stat().st_size > 1000 for o in data["overlays"])

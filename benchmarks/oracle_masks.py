@@ -19,7 +19,7 @@ summary compares the rendered visible pixel counts with ``scene_gt_info.json``'s
 
 Every instance with at least one visible pixel becomes a detection: category = its obj_id, score 1,
 bbox = the mask's box, time 0 (an oracle takes no time), images = those of the BOP19 targets.
-:class:`GTMasks` is the one renderer of GT visible masks (``benchmarks/failures.py`` uses it too).
+:class:`GTMasks` renders the GT visible masks of the annotated objects.
 """
 from __future__ import annotations
 

@@ -25,6 +25,8 @@ def main() -> None:
 
     found = {}
     for path in sorted(Path(a.out).rglob("evaluation.json")):
+        if "mlartifacts" in path.parts:  # MLflow's copies of the same files
+            continue
         loss = json.loads(path.read_text()).get("loss_classes")
         if loss:
             found[str(path.parent)] = loss

@@ -205,6 +205,8 @@ def summarize(rows: list[tuple]) -> dict:
             "shares": shares, "wrong_pose": sum(total[k] for k in WRONG_POSE),
             "mask_ceiling": (n - total["no_mask"]) / n if n else 0.0,
             "per_object": {o: per_obj[o] for o in sorted(per_obj)},
+            "per_object_shares": {o: {k: v / sum(per_obj[o].values()) for k, v in per_obj[o].items()}
+                                  for o in sorted(per_obj)},
             "targets": {"fields": list(TARGET_FIELDS), "rows": [list(r) for r in rows]}}
 
 

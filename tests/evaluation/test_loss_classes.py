@@ -78,6 +78,7 @@ def test_classes_add_up_and_summarize(three):
     n = int(img.valid.sum())
     assert loss["n_targets"] == n == sum(loss["counts"].values()) == len(loss["targets"]["rows"])
     assert loss["per_object"][o] == dict(dict.fromkeys(CLASSES, 0), correct=1, refinement=1, no_mask=1)
+    assert loss["per_object_shares"][o]["correct"] == pytest.approx(1 / t.inst_count)
     assert loss["counts"]["no_mask"] == n - 2 and loss["wrong_pose"] == 1
     assert loss["mask_ceiling"] == pytest.approx(2 / n)
     assert loss["pose_sources"] == {"a": {"poses": 1, "correct": 1, "pose_share": 0.5, "correct_share": 1.0},

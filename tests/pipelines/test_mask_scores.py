@@ -133,3 +133,20 @@ def test_report_shows_sources_gains_and_class_overlays(real_ref, synth_root, tmp
     present = {c for v in loss.values() for c in v["counts"] if v["counts"][c]}
     assert {o["class"] for o in data["overlays"]} == present  # each class that occurs is drawn
     assert all((tmp_path / "report" / "overlays" / o["png"]).stat().st_size > 1000 for o in data["overlays"])
+
+
+def test_loss_classes_equal_on_a_rerun_from_cache(real_ref, tmp_path):
+    """The classes come from the cached stage records: a rerun (2 threads, nothing recomputed) gives the same."""
+    import dataclasses
+
+    from pipelines_helpers import copy_cache, ran
+
+    from bopbench.pipelines.run import run_benchmark
+
+    opts = dataclasses.replace(real_ref.opts, out_dir=tmp_path / "out", track=False, threads=2, bootstrap=0,
+                               cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / "cache"))
+    run = run_benchmark(opts)
+    assert not {s: k for s, k in ran(run).items() if s in ("matching", "refinement", "nms")}
+    for again, ref in zip(run.results, real_ref.run.results):
+        a, b = (json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"] for r in (again, ref))
+        assert a == b and a["n_targets"] > 0

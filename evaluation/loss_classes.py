@@ -38,7 +38,9 @@ CORRECT_MSSD_TH = 0.2
 GOOD_MASK_IOU = 0.5
 WRONG_POSE = ("nms", "selection", "refinement", "coarse")
 CLASSES = ("correct",) + WRONG_POSE + ("no_mask",)
-TARGET_FIELDS = ("scene_id", "im_id", "obj_id", "gt_id", "class")
+TARGET_FIELDS = ("scene_id", "im_id", "obj_id", "gt_id", "class", "pose_from")
+"""A target's row; ``pose_from``: the segmenter of the final pose that matched it, else of the final pose of
+its object nearest to it (by MSSD), "" when its object has no final pose."""
 
 
 @dataclass(frozen=True)
@@ -127,10 +129,11 @@ def _right(R, t, img: ImageRecords, g: int, model) -> np.ndarray:
     return err < CORRECT_MSSD_TH
 
 
-def evaluator_matches(img: ImageRecords, models: dict) -> tuple[set[int], list[bool]]:
-    """``(matched GT indices, per final pose: it matched a target)`` by the evaluator's rules at the threshold."""
+def evaluator_matches(img: ImageRecords, models: dict) -> tuple[dict[int, int], list[bool]]:
+    """``({matched GT index: final pose row}, per final pose: it matched a target)`` by the evaluator's
+    rules at the threshold."""
     order = gt_visit_order(len(img.gt_obj))
-    matched, correct = set(), [False] * len(img.finals)
+    matched, correct = {}, [False] * len(img.finals)
     for o, n in img.inst_count.items():
         rows = top_by_score([i for i, f in enumerate(img.finals) if f.obj_id == o],
                             np.array([f.score for f in img.finals]), n)
@@ -141,9 +144,20 @@ def evaluator_matches(img: ImageRecords, models: dict) -> tuple[set[int], list[b
         hit = greedy_match(err[:, :, None], np.array([CORRECT_MSSD_TH]), img.valid[g_idx])[0]
         for r, h in zip(rows, hit):
             if h >= 0:
-                matched.add(int(g_idx[h]))
+                matched[int(g_idx[h])] = r
                 correct[r] = True
     return matched, correct
+
+
+def pose_from(img: ImageRecords, g: int, matched: dict[int, int], model) -> str:
+    """The segmenter of the final pose that matched GT ``g``, else of its object's final pose nearest to it."""
+    if g in matched:
+        return img.finals[matched[g]].segmenter
+    mine = [f for f in img.finals if f.obj_id == img.gt_obj[g]]
+    if not mine:
+        return ""
+    err = [float(_errors(f, img, np.array([g]), model)[0]) for f in mine]
+    return mine[int(np.argmin(err))].segmenter
 
 
 def _errors(f: FinalPose, img: ImageRecords, g_idx: np.ndarray, model) -> np.ndarray:
@@ -165,7 +179,7 @@ def _good_masks(img: ImageRecords, g: int) -> list[CandidateRecord]:
     return [c for c, v in zip(mine, iou.reshape(-1)) if v >= GOOD_MASK_IOU]
 
 
-def target_class(img: ImageRecords, g: int, matched: set[int], model) -> str:
+def target_class(img: ImageRecords, g: int, matched, model) -> str:
     """The class of target ``g`` of ``img`` (the module doc's rules, in order)."""
     if g in matched:
         return "correct"
@@ -185,10 +199,13 @@ def target_class(img: ImageRecords, g: int, matched: set[int], model) -> str:
 
 
 def classify_image(img: ImageRecords, models: dict) -> tuple[list[tuple], list[bool]]:
-    """``(target rows (scene_id, im_id, obj_id, gt_id, class), per final pose: correct)`` of one image."""
+    """``(target rows (:data:`TARGET_FIELDS`), per final pose: correct)`` of one image."""
     matched, correct = evaluator_matches(img, models)
-    rows = [(img.scene_id, img.im_id, int(img.gt_obj[g]), int(g),
-             target_class(img, int(g), matched, models[int(img.gt_obj[g])])) for g in np.flatnonzero(img.valid)]
+    rows = []
+    for g in (int(g) for g in np.flatnonzero(img.valid)):
+        model = models[int(img.gt_obj[g])]
+        rows.append((img.scene_id, img.im_id, int(img.gt_obj[g]), g, target_class(img, g, matched, model),
+                     pose_from(img, g, matched, model)))
     return rows, correct
 
 
@@ -196,7 +213,7 @@ def summarize(rows: list[tuple]) -> dict:
     """Counts and shares of :data:`CLASSES` over the target rows, per object too, and the mask ceiling."""
     total = dict.fromkeys(CLASSES, 0)
     per_obj: dict[int, dict] = {}
-    for _, _, o, _, c in rows:
+    for _, _, o, _, c, *_ in rows:
         total[c] += 1
         per_obj.setdefault(int(o), dict.fromkeys(CLASSES, 0))[c] += 1
     n = len(rows)
@@ -236,22 +253,24 @@ def loss_classes(images: list[ImageRecords], models: dict, ensemble=()) -> dict:
     return out
 
 
-def target_classes(loss: dict) -> dict[tuple, str]:
-    """``{(scene_id, im_id, obj_id, gt_id): class}`` from a ``"loss_classes"`` entry."""
+def target_classes(loss: dict) -> dict[tuple, tuple[str, str]]:
+    """``{(scene_id, im_id, obj_id, gt_id): (class, pose_from)}`` from a ``"loss_classes"`` entry."""
     f = loss["targets"]["fields"]
     i = [f.index(k) for k in TARGET_FIELDS]
-    return {tuple(int(r[j]) for j in i[:4]): r[i[4]] for r in loss["targets"]["rows"]}
+    return {tuple(int(r[j]) for j in i[:4]): (r[i[4]], r[i[5]]) for r in loss["targets"]["rows"]}
 
 
-def ensemble_gain(base: dict, more: dict) -> dict:
-    """What adding a segmenter gained: ``base`` and ``more`` are the ``"loss_classes"`` entries of two
-    ensembles that differ by it. ``newly_correct``: targets correct with it, not without; ``lost``: correct
-    without it, not with it (the base's candidates and poses are all still there: NMS kept another, worse pose)."""
+def ensemble_gain(base: dict, more: dict, added: str = "") -> dict:
+    """What adding segmenter ``added`` gained: ``base`` and ``more`` are the ``"loss_classes"`` entries of
+    two ensembles that differ by it. ``newly_correct``: targets correct with it, not without;
+    ``lost``: correct without it, not with it (the base's candidates and poses are all still there: NMS
+    kept another, worse pose), ``lost_to_added`` of them where that pose is the added segmenter's."""
     a, b = target_classes(base), target_classes(more)
     common = a.keys() & b.keys()
-    new = sum(a[k] != "correct" and b[k] == "correct" for k in common)
-    lost = sum(a[k] == "correct" and b[k] != "correct" for k in common)
-    return {"newly_correct": new, "lost": lost, "net": new - lost, "n_targets": len(common)}
+    new = sum(a[k][0] != "correct" and b[k][0] == "correct" for k in common)
+    lost = [k for k in common if a[k][0] == "correct" and b[k][0] != "correct"]
+    return {"newly_correct": new, "lost": len(lost), "lost_to_added": sum(b[k][1] == added for k in lost) if added else 0,
+            "net": new - len(lost), "n_targets": len(common)}
 
 
 def loss_table(loss: dict) -> str:

@@ -4,7 +4,8 @@ gained, and overlays of a few targets of each loss class.
 - pose sources: per run and segmenter of its ensemble, the share of its final poses
   (``pose_share_<segmenter>``) and of its correct ones (``correct_share_<segmenter>``), from the metrics;
 - gains: for each pair of runs of one dataset and config whose ensembles differ by one segmenter, the
-  targets newly correct with it and those lost (correct without it, not with it:
+  targets newly correct with it and those lost (correct without it, not with it; of those, how many
+  to a pose of the added segmenter:
   :func:`bopbench.evaluation.loss_classes.ensemble_gain`), from the runs' ``eval/evaluation.json``;
 - class overlays: for each loss class up to ``per_class`` targets (spread over the runs and their
   targets): the image with the run's final poses of the target's object (left) and the target's GT pose
@@ -65,8 +66,9 @@ def gain_rows(runs: list[RunRecord], losses: dict[str, dict]) -> list[dict]:
         for b in have:
             added = set(b.members) - set(a.members)
             if (a.dataset, a.config) == (b.dataset, b.config) and set(a.members) < set(b.members) and len(added) == 1:
-                g = ensemble_gain(losses[a.run_id], losses[b.run_id])
-                rows.append({"base": a.ensemble, "with": b.ensemble, "added": added.pop(), "dataset": a.dataset,
+                s = added.pop()
+                g = ensemble_gain(losses[a.run_id], losses[b.run_id], s)
+                rows.append({"base": a.ensemble, "with": b.ensemble, "added": s, "dataset": a.dataset,
                              "config": a.config, **g})
     return rows
 
@@ -78,7 +80,7 @@ def pick_targets(runs: list[RunRecord], losses: dict[str, dict], per_class: int)
 
     out = []
     for k in LOSS_CLASSES:
-        found = [(r, t) for r in runs if r.run_id in losses for t, c in target_classes(losses[r.run_id]).items()
+        found = [(r, t) for r in runs if r.run_id in losses for t, (c, _) in target_classes(losses[r.run_id]).items()
                  if c == k]
         if found and per_class > 0:
             idx = np.unique(np.round(np.linspace(0, len(found) - 1, min(per_class, len(found)))).astype(int))
@@ -109,8 +111,10 @@ def details_html(runs: list[RunRecord], tracking_uri: str, dataset_root: Path | 
             [[lab, s, _pct(p), _pct(c)] for lab, s, p, c in src]))
     if gains:
         parts.append("<h3>What adding a segmenter gained</h3>" + _table(
-            ["dataset", "config", "ensemble", "+ segmenter", "targets newly correct", "targets lost", "net"],
-            [[g["dataset"], g["config"], g["base"], g["added"], g["newly_correct"], g["lost"], g["net"]]
+            ["dataset", "config", "ensemble", "+ segmenter", "targets newly correct", "targets lost",
+             "of them to its pose", "net"],
+            [[g["dataset"], g["config"], g["base"], g["added"], g["newly_correct"], g["lost"], g["lost_to_added"],
+              g["net"]]
              for g in gains]))
     shown = class_overlays(pick_targets(runs, losses, per_class), tracking_uri, dataset_root, out_dir)
     parts.append(shown[0])

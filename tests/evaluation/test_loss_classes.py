@@ -81,6 +81,9 @@ def test_classes_add_up_and_summarize(three):
     assert loss["per_object_shares"][o]["correct"] == pytest.approx(1 / t.inst_count)
     assert loss["counts"]["no_mask"] == n - 2 and loss["wrong_pose"] == 1
     assert loss["mask_ceiling"] == pytest.approx(2 / n)
+    by_gt = {r[3]: r for r in loss["targets"]["rows"]}
+    assert by_gt[gs[0]][4:] == ["correct", "a"] and by_gt[gs[1]][4:] == ["refinement", "b"]  # the nearest final pose
+    assert by_gt[gs[2]][4:] == ["no_mask", "b"] or by_gt[gs[2]][4:] == ["no_mask", "a"]
     assert loss["pose_sources"] == {"a": {"poses": 1, "correct": 1, "pose_share": 0.5, "correct_share": 1.0},
                                     "b": {"poses": 1, "correct": 0, "pose_share": 0.5, "correct_share": 0.0}}
 
@@ -110,9 +113,10 @@ def test_matching_is_the_evaluators(tiny_ds, three):
 
 
 def test_gain_of_a_segmenter():
-    rows = lambda cs: {"targets": {"fields": ["scene_id", "im_id", "obj_id", "gt_id", "class"],  # noqa: E731
-                                   "rows": [[1, 2, 3, g, c] for g, c in enumerate(cs)]}}
-    base = rows(["correct", "no_mask", "coarse", "correct"])
-    more = rows(["correct", "correct", "correct", "nms"])
-    assert ensemble_gain(base, more) == {"newly_correct": 2, "lost": 1, "net": 1, "n_targets": 4}
-    assert summarize([tuple(r) for r in more["targets"]["rows"]])["counts"]["nms"] == 1
+    fields = ["scene_id", "im_id", "obj_id", "gt_id", "class", "pose_from"]
+    rows = lambda cs: {"targets": {"fields": fields, "rows": [[1, 2, 3, g, *c] for g, c in enumerate(cs)]}}  # noqa: E731
+    base = rows([("correct", "a"), ("no_mask", ""), ("coarse", "a"), ("correct", "a"), ("correct", "a")])
+    more = rows([("correct", "a"), ("correct", "b"), ("correct", "b"), ("nms", "b"), ("nms", "a")])
+    assert ensemble_gain(base, more, "b") == {"newly_correct": 2, "lost": 2, "lost_to_added": 1, "net": 0,
+                                              "n_targets": 5}
+    assert summarize([tuple(r) for r in more["targets"]["rows"]])["counts"]["nms"] == 2

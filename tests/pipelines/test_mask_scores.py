@@ -73,8 +73,10 @@ def test_loss_classes_add_up_to_the_targets(real_ref):
         src = loss["pose_sources"]
         assert sum(v["correct"] for v in src.values()) == loss["counts"]["correct"]
         assert all(r.metrics[f"correct_share_{s}"] == v["correct_share"] for s, v in src.items())
-    gain = ensemble_gain(by["tight"], by["tight+bloated"])
+    gain = ensemble_gain(by["tight"], by["tight+bloated"], "bloated")
     assert gain["net"] == by["tight+bloated"]["counts"]["correct"] - by["tight"]["counts"]["correct"]
+    assert gain["lost_to_added"] <= gain["lost"]
+    assert {r[5] for r in by["tight"]["targets"]["rows"]} <= {"tight", ""}
 
 
 def _rows(path):
@@ -128,7 +130,7 @@ def test_report_shows_sources_gains_and_class_overlays(real_ref, synth_root, tmp
     assert [row[1:] for row in data["pose_sources"]] == [
         [s, union.metrics[f"pose_share_{s}"], union.metrics[f"correct_share_{s}"]] for s in ("tight", "bloated")]
     loss = {k: json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"] for k, r in by.items()}
-    want = ensemble_gain(loss["tight"], loss["tight+bloated"])
+    want = ensemble_gain(loss["tight"], loss["tight+bloated"], "bloated")
     assert [{k: g[k] for k in want} for g in data["gains"]] == [want]
     present = {c for v in loss.values() for c in v["counts"] if v["counts"][c]}
     assert {o["class"] for o in data["overlays"]} == present  # each class that occurs is drawn

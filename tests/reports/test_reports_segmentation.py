@@ -25,8 +25,8 @@ def test_points_figure_and_png(tmp_path):
 
 
 def _loss(rows):
-    return {"targets": {"fields": ["scene_id", "im_id", "obj_id", "gt_id", "class"],
-                        "rows": [[1, 0, 5, g, c] for g, c in enumerate(rows)]}}
+    return {"targets": {"fields": ["scene_id", "im_id", "obj_id", "gt_id", "class", "pose_from"],
+                        "rows": [[1, 0, 5, g, c, "gt" if c == "nms" else "sam"] for g, c in enumerate(rows)]}}
 
 
 def test_split_bars_sources_gains_and_picks():
@@ -48,8 +48,8 @@ def test_split_bars_sources_gains_and_picks():
               runs[1].run_id: _loss(["nms", "correct", "correct", "nms"]),
               runs[2].run_id: _loss(["correct", "correct", "correct", "coarse"])}
     gains = gain_rows(runs, losses)  # sam -> sam+gt (+gt) and gt -> sam+gt (+sam); sam vs gt differ by two
-    assert [(g["base"], g["added"], g["newly_correct"], g["lost"]) for g in gains] == [
-        ("sam", "gt", 2, 1), ("gt", "sam", 0, 1)]
+    assert [(g["base"], g["added"], g["newly_correct"], g["lost"], g["lost_to_added"]) for g in gains] == [
+        ("sam", "gt", 2, 1, 1), ("gt", "sam", 0, 1, 0)]
     picked = pick_targets(runs, losses, per_class=2)
     by_class = {}
     for k, r, t in picked:

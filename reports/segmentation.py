@@ -111,7 +111,7 @@ def segmentation_png(points: list[SegPoint], path: Path) -> Path:
         left = [x + v for x, v in zip(left, vals)]
     b.set_xlim(0, 1)
     b.set_xlabel("share of the targets")
-    b.legend(fontsize=7)
+    b.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the bars, not on them
     b.tick_params(axis="y", labelsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=110, bbox_inches="tight")

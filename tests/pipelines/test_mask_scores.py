@@ -57,13 +57,26 @@ def test_compare_shows_both_segap(real_ref, capsys):
 
 def test_loss_classes_add_up_to_the_targets(real_ref):
     from bopbench.evaluation.image_matches import load_matches
+    from bopbench.evaluation.loss_classes import CLASSES, ensemble_gain
 
+    by = {}
     for r in real_ref.run.results:
-        loss = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
+        loss = by[r.label] = json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"]
         n = int(load_matches(r.out_dir / "matches.npz").n_targets.sum())
-        assert sum(loss["counts"].values()) == loss["n_targets"] == n
+        assert set(loss["counts"]) == set(CLASSES)
+        assert sum(loss["counts"].values()) == loss["n_targets"] == n == len(loss["targets"]["rows"])
         assert sum(sum(c.values()) for c in loss["per_object"].values()) == n
+        assert loss["counts"]["correct"] == loss["correct_evaluator"]  # per instance = the evaluator's count
         assert r.metrics["mask_ceiling"] == loss["mask_ceiling"] >= loss["shares"]["correct"]
+        assert r.metrics["loss_n_wrong_pose"] == sum(loss["counts"][k] for k in ("nms", "selection", "refinement",
+                                                                                "coarse"))
+        src = loss["pose_sources"]
+        assert sum(v["correct"] for v in src.values()) == loss["counts"]["correct"]
+        assert all(r.metrics[f"correct_share_{s}"] == v["correct_share"] for s, v in src.items())
+    gain = ensemble_gain(by["tight"], by["tight+bloated"], "bloated")
+    assert gain["net"] == by["tight+bloated"]["counts"]["correct"] - by["tight"]["counts"]["correct"]
+    assert gain["lost_to_added"] <= gain["lost"]
+    assert {r[5] for r in by["tight"]["targets"]["rows"]} <= {"tight", ""}
 
 
 def _rows(path):
@@ -101,3 +114,41 @@ def test_provenance_stable_across_schedulers_and_cache_reruns(real_ref, tmp_path
                                    cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / name / "cache", stages), **kw)
         run = run_benchmark(opts)
         assert provenance_path(run.results[0].csv_path).read_bytes() == want, name
+
+
+def test_report_shows_sources_gains_and_class_overlays(real_ref, synth_root, tmp_path):
+    import re
+
+    from bopbench.evaluation.loss_classes import ensemble_gain
+    from bopbench.reports.build import build_report
+
+    page = build_report(real_ref.uri, "t", out_dir=tmp_path / "report", dataset_root=synth_root,
+                        n_overlays=1).read_text()
+    data = json.loads(re.search(r'id="bopbench-data">(.*?)</script>', page).group(1))["segmentation_details"]
+    by = {r.label: r for r in real_ref.run.results}
+    union = by["tight+bloated"]
+    assert [row[1:] for row in data["pose_sources"]] == [
+        [s, union.metrics[f"pose_share_{s}"], union.metrics[f"correct_share_{s}"]] for s in ("tight", "bloated")]
+    loss = {k: json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"] for k, r in by.items()}
+    want = ensemble_gain(loss["tight"], loss["tight+bloated"], "bloated")
+    assert [{k: g[k] for k in want} for g in data["gains"]] == [want]
+    present = {c for v in loss.values() for c in v["counts"] if v["counts"][c]}
+    assert {o["class"] for o in data["overlays"]} == present  # each class that occurs is drawn
+    assert all((tmp_path / "report" / "overlays" / o["png"]).stat().st_size > 1000 for o in data["overlays"])
+
+
+def test_loss_classes_equal_on_a_rerun_from_cache(real_ref, tmp_path):
+    """The classes come from the cached stage records: a rerun (2 threads, nothing recomputed) gives the same."""
+    import dataclasses
+
+    from pipelines_helpers import copy_cache, ran
+
+    from bopbench.pipelines.run import run_benchmark
+
+    opts = dataclasses.replace(real_ref.opts, out_dir=tmp_path / "out", track=False, threads=2, bootstrap=0,
+                               cache_dir=copy_cache(real_ref.opts.cache_dir, tmp_path / "cache"))
+    run = run_benchmark(opts)
+    assert not {s: k for s, k in ran(run).items() if s in ("matching", "refinement", "nms")}
+    for again, ref in zip(run.results, real_ref.run.results):
+        a, b = (json.loads((r.out_dir / "evaluation.json").read_text())["loss_classes"] for r in (again, ref))
+        assert a == b and a["n_targets"] > 0

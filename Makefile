@@ -55,8 +55,11 @@ test: setup
 perf: setup
 	$(PY) benchmarks/run_all.py $(PERF_ARGS)
 
+# DATASET=core (the seven core BOP datasets) or DATASET=a,b: every dataset in one DAG, the leaderboard table.
+comma := ,
+BENCH_DATASETS_ARG = $(if $(or $(findstring $(comma),$(DATASET)),$(filter core,$(DATASET))),--datasets,--dataset) $(DATASET)
 bench: setup
-	$(VENV)/bin/bopbench bench --dataset $(DATASET) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
+	$(VENV)/bin/bopbench bench $(BENCH_DATASETS_ARG) --bop-root $(BOP_ROOT) --synth-root $(SYNTH_ROOT) \
 		--out $(OUT) --experiment $(EXPERIMENT) $(if $(SEGMENTATION),--segmentation $(SEGMENTATION),) \
 		$(if $(CONFIG),--config $(CONFIG),) $(if $(WORKERS),--workers $(WORKERS),) $(BENCH_ARGS)
 

@@ -42,6 +42,7 @@ nav:
       - Configuration and presets: configuration.md
       - Evaluation: evaluation.md
       - Comparisons and uncertainty: comparisons.md
+      - The leaderboard row: leaderboard.md
       - Reports and MLflow: tracking.md
       - Clusters and GPUs: clusters.md
       - The cache: cache.md

@@ -150,6 +150,8 @@ LAYOUTS: dict[str, DatasetLayout] = {lay.name: lay for lay in (
     DatasetLayout("hopev2", image_size=(1920, 1080)),
     DatasetLayout("handal", image_ext=".jpg", image_size=(1920, 1440)),
 )}
+# The seven core datasets of the BOP challenge (the leaderboard's columns; ``bench --datasets core``).
+CORE_DATASETS = ("lmo", "tless", "tudl", "icbin", "itodd", "hb", "ycbv")
 # Names of the datasets ``bopbench synth --like`` can imitate (every known layout but LM: LM-O covers it).
 LIKE_NAMES = tuple(n for n in LAYOUTS if n != "lm")
 

@@ -33,8 +33,6 @@ one warning.
 """
 from __future__ import annotations
 
-import contextlib
-import io
 import os
 import warnings
 from pathlib import Path
@@ -42,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from bopbench.core.errors import DataError
+from bopbench.core.quiet import quiet_stdout
 
 TASKS = {"segmentation": "segm", "detection2d": "bbox"}
 """``bopbench eval --task`` -> COCO annotation type."""
@@ -215,7 +214,7 @@ def accumulated_cocoeval(gt: dict, results: list[dict], ann_type: str):
 
     With no result, COCOeval runs on an empty detection set. pycocotools' printing is swallowed.
     """
-    with contextlib.redirect_stdout(io.StringIO()):
+    with quiet_stdout():
         coco_gt = _coco(gt)
         if ann_type == "segm":
             _binary_rles(results, gt)
@@ -233,7 +232,7 @@ def accumulated_cocoeval(gt: dict, results: list[dict], ann_type: str):
 def coco_stats(gt: dict, results: list[dict], ann_type: str) -> dict[str, float]:
     """COCOeval's 12 stats of merged inputs (:func:`merged_inputs`), keyed by :data:`SCORE_KEYS`."""
     ev = accumulated_cocoeval(gt, results, ann_type)
-    with contextlib.redirect_stdout(io.StringIO()):
+    with quiet_stdout():
         _summarize(ev)
     return {k: float(v) for k, v in zip(SCORE_KEYS, ev.stats)}
 

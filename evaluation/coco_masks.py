@@ -13,10 +13,10 @@ per-image results (no re-matching), its AP the same mean.
 from __future__ import annotations
 
 import copy
-import contextlib
-import io
 
 import numpy as np
+
+from bopbench.core.quiet import quiet_stdout
 
 from .bootstrap import percentile_interval, resample_weights
 from .coco_eval import accumulated_cocoeval, merged_inputs, np1_mean
@@ -53,7 +53,7 @@ def _resampled_ap(ev, weights: np.ndarray) -> float:
     r.params.imgIds = list(range(len(pos)))
     r.params.areaRng, r.params.areaRngLbl, r.params.maxDets = pe.areaRng[:1], pe.areaRngLbl[:1], pe.maxDets[-1:]
     r.evalImgs = [ev.evalImgs[k * n_a * n_img + i] for k in range(len(pe.catIds)) for i in pos]
-    with contextlib.redirect_stdout(io.StringIO()):
+    with quiet_stdout():
         r.accumulate()
     return _ap(r.eval["precision"])
 

@@ -14,6 +14,7 @@ Sub-commands::
     bopbench eval --task segmentation|detection2d [--bbox-type amodal|modal] --results DETECTIONS.json|DIR ...
     bopbench bench [--dataset synth|NAME] [--bop-root DIR] [--synth-root DIR] [--segmentation a,b]
                    (without --segmentation on NAME: every segmenter with a detections file for it)
+    bopbench bench --datasets A,B,...|core [--synth-like] ...   (one DAG; the leaderboard table)
     bopbench cache info|verify|clear [--cache DIR] [--fix]
     bopbench report --experiment E --tracking-uri URI --out DIR
     bopbench compare RUN_A RUN_B [--tracking-uri URI] [--dataset-root ROOT] [--bootstrap B] [--json]
@@ -194,6 +195,12 @@ def build_parser() -> argparse.ArgumentParser:
                        f"{MAX_ENSEMBLE_SEGMENTERS} segmenters each alone and their union, unless --all-ensembles. "
                        "Prints the table of AR and FPS per ensemble, then builds the report of this bench.")
     p.add_argument("--dataset", default="synth")
+    p.add_argument("--datasets", default=None, metavar="A,B,...|core",
+                   help="several datasets in one DAG and the leaderboard table (AR per dataset, the mean over the "
+                        "datasets with test GT, time per image); 'core' = the seven core BOP datasets")
+    p.add_argument("--synth-like", action="store_true",
+                   help="with --datasets: the synthetic stand-ins of `synth --like NAME` under --synth-root "
+                        "(generated where absent, --synth-preset) instead of BOP_ROOT/NAME")
     p.add_argument("--synth-root", type=Path, default=Path("./data/synth-default"),
                    help="where the synthetic dataset lives (SYNTH_ROOT/synth)")
     p.add_argument("--synth-preset", choices=("tiny", "default"), default="default")
@@ -447,6 +454,10 @@ def cmd_bench(a) -> int:
     from bopbench.pipelines.config import list_presets
 
     _preflight(a)
+    if a.datasets:  # several datasets in one DAG: the leaderboard row
+        from bopbench.pipelines.bench_datasets import cmd_bench_datasets
+
+        return cmd_bench_datasets(a)
     if a.dataset == "synth":
         root = a.synth_root
         from bopbench.datasets.synth import generate, is_current

@@ -74,6 +74,7 @@ class RunOptions:
     stages: StageSet = dataclasses.field(default_factory=StageSet)
     run_name: str | None = None
     registry: Registry = REGISTRY  # the stages (tests may add one: Registry.with_stage)
+    executor: object | None = None  # a shared executor (several datasets in one DAG: pipelines.leaderboard)
 
 
 @dataclasses.dataclass
@@ -417,8 +418,8 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     metas: dict[str, dict] = {}
     wall: dict[str, float] = {}
 
-    with Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
-                  progress=opts.progress, on_node=tracker.progress if tracker else None) as ex:
+    with opts.executor or Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
+                                   progress=opts.progress, on_node=tracker.progress if tracker else None) as ex:
         # 1. ingestion
         g, ing_keys = dag.ingestion_graph(ctx, ds, det_paths)
         t0 = time.perf_counter()

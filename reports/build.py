@@ -3,6 +3,7 @@
 Writes into ``out_dir``::
 
     index.html                  self-contained page (plotly.js inlined once, PNGs as data URIs)
+    figures/leaderboard_<task>.png  mean score vs FPS of the leaderboard rows (runs over 2+ datasets)
     figures/scatter.png         AR vs FPS with the Pareto front
     figures/table_<task>.png    per-dataset table(s)
     figures/ensembles.png       ensemble comparison
@@ -242,7 +243,13 @@ def _runs_section(x: _ReportInputs) -> Section:
                    _runs_html(x.runs, x.stages))
 
 
-_SECTIONS = (_scatter_section, _tables_section, _ensembles_section, _segmentation_section, _ablations_section,
+def _leaderboard_section(x: _ReportInputs) -> Section | None:
+    from bopbench.reports.leaderboard import leaderboard_section
+
+    return leaderboard_section(x.runs, x.fig_dir, x.data)
+
+
+_SECTIONS = (_leaderboard_section, _scatter_section, _tables_section, _ensembles_section, _segmentation_section, _ablations_section,
              _stages_section, _recall_section, _overlays_section, _runs_section)
 """The report's sections, in page order (each returns its Section, or None to leave it out)."""
 

@@ -1,0 +1,132 @@
+"""Several datasets in one DAG (``bench --datasets``): the leaderboard row equals each dataset's own bench.
+
+The stand-in stages (toy_stages) on three mini datasets: two with GT, one without (submission only),
+two configs, two ensembles; the real evaluation scores their CSVs.
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from toy_stages import H, K, W, ToyStages, make_mini_dataset
+
+from bopbench.core.camera import depth_to_points
+from bopbench.datasets import writer
+from bopbench.datasets.bop import BopDataset
+from bopbench.datasets.types import GTInfo, GTInstance
+from bopbench.pipelines.config import build_config
+from bopbench.pipelines.leaderboard import leaderboard_table, run_leaderboard
+from bopbench.pipelines.run import RunOptions, run_benchmark
+from bopbench.reports.leaderboard import SUBMISSION_ONLY, format_leaderboard
+
+ENSEMBLES = [("sa",), ("sa", "sb")]
+
+
+def _add_gt(root: Path, name: str, hits: set[tuple[int, int]]) -> None:
+    """GT that the stand-in stages find on the images and objects of ``hits`` (their pose puts the
+    box at the mean point of its mask's depth; make_mini_dataset's masks and depth), and a
+    ``scene_gt_info.json`` beside it (the split then has GT)."""
+    ds = BopDataset.open(root, name)
+    for sid in ds.scene_ids:
+        gts = ds.scene_gt(sid)
+        for (im, obj_id) in hits:
+            m = np.zeros((H, W), bool)
+            m[10:30, (5 if obj_id == 1 else 30):(25 if obj_id == 1 else 50) + im] = True
+            pts, _ = depth_to_points(np.full((H, W), 700.0 + 10 * im), K, mask=m)
+            gts[im] = [GTInstance(g.obj_id, g.R, pts.mean(0) if g.obj_id == obj_id else g.t, g.inst_idx)
+                       for g in gts[im]]
+        writer.write_scene_gt(ds.gt_file(sid), gts)
+        infos = {im: [GTInfo((0, 0, 10, 10), (0, 0, 10, 10), 100, 100, 100, 1.0) for _ in insts]
+                 for im, insts in gts.items()}
+        writer.write_scene_gt_info(ds.scene_path(sid) / "scene_gt_info.json", infos)
+
+
+@pytest.fixture(scope="module")
+def three_root(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("bop3")
+    make_mini_dataset(root, n_images=5, name="mini")
+    make_mini_dataset(root, n_images=4, name="minib")
+    make_mini_dataset(root, n_images=3, name="minic")
+    _add_gt(root, "mini", {(1, 1), (2, 1)})
+    _add_gt(root, "minib", {(1, 1), (1, 2), (3, 2)})
+    (root / "minic" / "test" / "000001" / "scene_gt.json").unlink()  # shipped without test GT
+    return root
+
+
+def _opts(root: Path, d: Path, dataset: str, cfg, **kw) -> RunOptions:
+    return RunOptions(dataset=dataset, bop_root=root, ensembles=ENSEMBLES, cfg=cfg, config_label=cfg.name,
+                      out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), metrics=("mssd", "mspd"),
+                      bootstrap=40, track=False, progress=False, threads=2, **kw)
+
+
+def _configs():
+    base = build_config()
+    return [base, dataclasses.replace(build_config("freezev2", ["matching.k=3"]), name="k3")]
+
+
+@pytest.fixture(scope="module")
+def board(three_root, tmp_path_factory):
+    d = tmp_path_factory.mktemp("board")
+    jobs = [_opts(three_root, d, ds, cfg) for cfg in _configs() for ds in ("mini", "minib", "minic")]
+    return run_leaderboard(jobs)
+
+
+def test_union_runs_every_phase_once_for_all_datasets(board):
+    assert not board.errors
+    assert len(board.runs) == 6
+    # ingestion, query caching, online: each phase is one graph over the six drivers
+    assert [r.drivers for r in board.rounds] == [6, 6, 6]
+    assert all(r.nodes > 0 for r in board.rounds)
+
+
+def test_table_equals_each_datasets_own_bench(board, three_root, tmp_path):
+    table = leaderboard_table(board)
+    assert table.datasets == ("mini", "minib", "minic")
+    assert table.with_gt == ("mini", "minib") and table.submission_only == ("minic",)
+    assert len(table.rows) == 4  # 2 configs x 2 ensembles
+    own = {}
+    for cfg in _configs():
+        for ds in ("mini", "minib"):
+            run = run_benchmark(_opts(three_root, tmp_path / f"{ds}-{cfg.name}", ds, cfg))
+            for r in run.results:
+                own[(cfg.name, r.label, ds)] = (r.metrics["AR"], r.metrics["AR_ci_low"], r.metrics["AR_ci_high"],
+                                                r.metrics["mean_time"])
+    for row in table.rows:
+        for ds, score, ci in zip(table.datasets, row.scores, row.intervals):
+            if ds == "minic":
+                assert score is None and ci is None
+                continue
+            ar, lo, hi, _ = own[(row.config, row.ensemble, ds)]
+            assert score == ar and ci == (lo, hi)
+        assert row.mean == pytest.approx(np.mean([own[(row.config, row.ensemble, d)][0] for d in ("mini", "minib")]),
+                                         abs=1e-15)
+    assert any(r.scores[0] != r.scores[1] for r in table.rows)  # the datasets really differ
+
+
+def test_submission_only_dataset_has_its_csv_and_no_score(board):
+    run = board.runs[("minic", "freezev2")]
+    assert run.eval_skipped and "no ground truth" in run.eval_skipped
+    assert all(r.csv_path.is_file() and r.evaluation is None for r in run.results)
+    text = format_leaderboard(leaderboard_table(board))
+    assert SUBMISSION_ONLY in text and "mean AR (mini, minib)" in text
+
+
+def test_time_per_image_is_the_mean_over_the_rows_datasets(board):
+    table = leaderboard_table(board)
+    for row in table.rows:
+        times = [next(r.metrics["mean_time"] for r in board.runs[(ds, row.config)].results if r.label == row.ensemble)
+                 for ds in table.datasets]
+        assert row.sec_per_image == pytest.approx(np.mean(times))
+
+
+def test_a_failing_dataset_is_recorded_and_the_others_finish(three_root, tmp_path):
+    root = tmp_path / "root"
+    shutil.copytree(three_root, root)
+    shutil.rmtree(root / "minib" / "detections" / "sb")  # ensemble sa+sb cannot run on minib
+    cfg = build_config()
+    res = run_leaderboard([_opts(root, tmp_path, ds, cfg, evaluate=False) for ds in ("mini", "minib")])
+    assert set(res.runs) == {("mini", "freezev2")}
+    assert "sb" in res.errors[("minib", "freezev2")]

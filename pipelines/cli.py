@@ -15,6 +15,7 @@ Sub-commands::
     bopbench bench [--dataset synth|NAME] [--bop-root DIR] [--synth-root DIR] [--segmentation a,b]
                    (without --segmentation on NAME: every segmenter with a detections file for it)
     bopbench bench --datasets A,B,...|core [--synth-like] ...   (one DAG; the leaderboard table)
+    bopbench submit --datasets A,B,...|core --config NAME --ensemble a,b [--out OUT] [--method M] [--dest DIR]
     bopbench cache info|verify|clear [--cache DIR] [--fix]
     bopbench report --experiment E --tracking-uri URI --out DIR
     bopbench compare RUN_A RUN_B [--tracking-uri URI] [--dataset-root ROOT] [--bootstrap B] [--json]
@@ -218,6 +219,19 @@ def build_parser() -> argparse.ArgumentParser:
                         "at a time, the config with one of its deviations from the paper reverted, then all (the "
                         "report adds a table like the paper's)")
     _add_run_options(p, bench=True)
+
+    p = sub.add_parser("submit", help="one config x ensemble of a bench as a BOP19 submission archive",
+                       description="Check the bench's results CSVs of one config and ensemble on each dataset by the "
+                       "rules of the BOP toolkit's check_results_bop19.py (and: no NaN, no repeated line, every "
+                       "target image present), name them <METHOD>_<dataset>-test.csv and put them in one archive "
+                       "with a summary.")
+    p.add_argument("--datasets", required=True, metavar="A,B,...|core", help="the datasets of the submission")
+    _add_bop_root(p, "bop_root", help_extra="; the bench's --synth-root for the synthetic stand-ins")
+    p.add_argument("--out", type=Path, default=Path("out"), help="the bench's output folder (default: out)")
+    p.add_argument("--config", required=True, help="the config's name, as the bench ran it (e.g. freezev2)")
+    p.add_argument("--ensemble", required=True, metavar="A,B", help="the ensemble's segmenters, e.g. cnos,sam6d")
+    p.add_argument("--method", default=None, help="the method name of the files (default: <config>-<ensemble>)")
+    p.add_argument("--dest", type=Path, default=None, help="where the archive goes (default: OUT/submission)")
 
     p = sub.add_parser("cache", help="inspect, verify or clear the cache",
                        description="Inspect, verify (size and SHA-256 of every entry) or clear the node cache.")
@@ -663,6 +677,17 @@ def cmd_cache(a) -> int:
     return 0
 
 
+def cmd_submit(a) -> int:
+    from bopbench.pipelines.bench_datasets import parse_datasets
+    from bopbench.pipelines.run import parse_ensembles
+    from bopbench.pipelines.submit import format_submission, make_submission
+
+    sub = make_submission(a.bop_root, parse_datasets(a.datasets), a.out, a.config,
+                          parse_ensembles(a.ensemble, None)[0], a.dest or a.out / "submission", a.method)
+    print(format_submission(sub))
+    return 0
+
+
 def cmd_report(a) -> int:
     from bopbench.reports.build import build_report
 
@@ -732,7 +757,7 @@ def cmd_doctor(a) -> int:
 
 COMMANDS = {"synth": cmd_synth, "info": cmd_info, "run": cmd_run, "eval": cmd_eval, "bench": cmd_bench,
             "cache": cmd_cache, "report": cmd_report, "presets": cmd_presets, "compare": cmd_compare,
-            "track": cmd_track, "doctor": cmd_doctor}
+            "track": cmd_track, "doctor": cmd_doctor, "submit": cmd_submit}
 
 
 def main(argv: list[str] | None = None, console: bool = False) -> int:

@@ -45,6 +45,7 @@ nav:
       - The leaderboard row: leaderboard.md
       - Reports and MLflow: tracking.md
       - Clusters and GPUs: clusters.md
+      - GPU and CPU workers: scaling.md
       - The cache: cache.md
       - Troubleshooting: troubleshooting.md
   - The method:

@@ -178,6 +178,17 @@ def _drive(member: "_Member", opts, tracker, lock, out: dict, errors: dict, stop
         member.shared.leave(member.name)
 
 
+def _resources(jobs: list):
+    """The GPU annotation of the jobs' shared graphs (they must agree on ``backends.device``)."""
+    from bopbench.pipelines.gpu_resources import gpu_resources
+
+    found = {gpu_resources(o.cfg, o.registry) for o in jobs}
+    if len(found) > 1:
+        raise ConfigError("bench --datasets: the configs disagree on backends.device (GPU and CPU nodes in one "
+                          "DAG); bench them apart, or --set backends.device=... for all")
+    return found.pop()
+
+
 def run_leaderboard(jobs: list, tracker=None) -> LeaderboardResult:
     """Run every job (a RunOptions per dataset × config) in one DAG per phase (see the module doc).
 
@@ -194,7 +205,7 @@ def run_leaderboard(jobs: list, tracker=None) -> LeaderboardResult:
     lock = threading.Lock()
     t0 = time.perf_counter()
     with Executor(workers=first.workers, scheduler=first.scheduler, threads=first.threads, progress=first.progress,
-                  on_node=tracker.progress if tracker is not None else None) as ex:
+                  on_node=tracker.progress if tracker is not None else None, resources=_resources(jobs)) as ex:
         shared = SharedGraphs(ex)
         # every member joins before any driver starts: a round waits for all of them
         members = [shared.member(n) for n in names]

@@ -34,6 +34,7 @@ from bopbench.core.errors import ConfigError, DataError
 from bopbench.pipelines import dag, interrupts
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
+from bopbench.pipelines.gpu_resources import gpu_resources
 from bopbench.pipelines.nodes import NodeContext, StageSet
 from bopbench.pipelines.preflight import check_run_options
 from bopbench.pipelines.provenance import write_provenance
@@ -419,7 +420,8 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     wall: dict[str, float] = {}
 
     with opts.executor or Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
-                                   progress=opts.progress, on_node=tracker.progress if tracker else None) as ex:
+                                   progress=opts.progress, on_node=tracker.progress if tracker else None,
+                                   resources=gpu_resources(cfg, opts.registry)) as ex:
         # 1. ingestion
         g, ing_keys = dag.ingestion_graph(ctx, ds, det_paths)
         t0 = time.perf_counter()

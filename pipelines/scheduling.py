@@ -81,11 +81,15 @@ class Executor:
         progress: show a progress bar per stage.
         on_node: called as ``on_node(stage, nodes_done, nodes_total)`` after each node of a graph
             (in the calling thread), e.g. to log progress to the tracking store.
+        resources: ``resources(key)`` → the Dask worker resources that node asks for
+            (:class:`~bopbench.pipelines.gpu_resources.GpuResources`; None: none). Distributed only:
+            the LocalCluster's workers then declare ``GPU=1`` each.
     """
 
     def __init__(self, workers: int | None = None, scheduler: str | None = None, threads: int | None = None,
-                 progress: bool = True, on_node=None):
+                 progress: bool = True, on_node=None, resources=None):
         check_parallelism(workers, scheduler, threads)
+        self.resources = resources
         self.workers = workers
         self.scheduler = scheduler
         self.threads = threads
@@ -113,8 +117,9 @@ class Executor:
                     raise ConfigError(f"--scheduler {self.scheduler}: could not connect to a Dask scheduler "
                                       f"({type(exc).__name__}: {exc}); check the address") from None
             else:
+                gpu = {"resources": {"GPU": 1}} if self.resources is not None else {}  # one GPU node per worker
                 self._cluster = LocalCluster(n_workers=self.workers, threads_per_worker=1, processes=True,
-                                             host="127.0.0.1", dashboard_address="127.0.0.1:0")
+                                             host="127.0.0.1", dashboard_address="127.0.0.1:0", **gpu)
                 self._client = Client(self._cluster)
             link = self.dashboard_link
             if link:
@@ -216,7 +221,13 @@ class Executor:
     def _run_distributed(self, graph: dict, keys: list[str], bars: _Bars) -> dict[str, dict]:
         from distributed import wait
 
-        futures = self._client.get(graph, keys, sync=False)
+        submitted = graph
+        if self.resources is not None:  # GPU nodes to the workers that declare the resource
+            from bopbench.pipelines.gpu_resources import annotated, check_gpu_workers
+
+            check_gpu_workers(self._client, graph, self.resources)
+            submitted = annotated(graph, self.resources)
+        futures = self._client.get(submitted, keys, sync=False)
         out: dict[str, dict] = {}
         pending = set(futures)
         try:

@@ -125,7 +125,13 @@ def get_experiment_id(client, name: str, artifact_dir: Path | None) -> str:
     if exp is not None:
         return exp.experiment_id
     loc = Path(artifact_dir).resolve().as_uri() if artifact_dir is not None else None
-    return client.create_experiment(name, artifact_location=loc)
+    try:
+        return client.create_experiment(name, artifact_location=loc)
+    except Exception:  # another process created it meanwhile (a tracking server: no file lock covers it)
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id
 
 
 def retrying(fn, *args, **kwargs):

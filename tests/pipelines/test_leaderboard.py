@@ -11,12 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toy_stages import H, K, W, ToyStages, make_mini_dataset
+from toy_stages import ToyStages, add_mini_gt, make_mini_dataset
 
-from bopbench.core.camera import depth_to_points
-from bopbench.datasets import writer
-from bopbench.datasets.bop import BopDataset
-from bopbench.datasets.types import GTInfo, GTInstance
 from bopbench.pipelines.config import build_config
 from bopbench.pipelines.leaderboard import leaderboard_table, run_leaderboard
 from bopbench.pipelines.run import RunOptions, run_benchmark
@@ -25,33 +21,14 @@ from bopbench.reports.leaderboard import SUBMISSION_ONLY, format_leaderboard
 ENSEMBLES = [("sa",), ("sa", "sb")]
 
 
-def _add_gt(root: Path, name: str, hits: set[tuple[int, int]]) -> None:
-    """GT that the stand-in stages find on the images and objects of ``hits`` (their pose puts the
-    box at the mean point of its mask's depth; make_mini_dataset's masks and depth), and a
-    ``scene_gt_info.json`` beside it (the split then has GT)."""
-    ds = BopDataset.open(root, name)
-    for sid in ds.scene_ids:
-        gts = ds.scene_gt(sid)
-        for (im, obj_id) in hits:
-            m = np.zeros((H, W), bool)
-            m[10:30, (5 if obj_id == 1 else 30):(25 if obj_id == 1 else 50) + im] = True
-            pts, _ = depth_to_points(np.full((H, W), 700.0 + 10 * im), K, mask=m)
-            gts[im] = [GTInstance(g.obj_id, g.R, pts.mean(0) if g.obj_id == obj_id else g.t, g.inst_idx)
-                       for g in gts[im]]
-        writer.write_scene_gt(ds.gt_file(sid), gts)
-        infos = {im: [GTInfo((0, 0, 10, 10), (0, 0, 10, 10), 100, 100, 100, 1.0) for _ in insts]
-                 for im, insts in gts.items()}
-        writer.write_scene_gt_info(ds.scene_path(sid) / "scene_gt_info.json", infos)
-
-
 @pytest.fixture(scope="module")
 def three_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("bop3")
     make_mini_dataset(root, n_images=5, name="mini")
     make_mini_dataset(root, n_images=4, name="minib")
     make_mini_dataset(root, n_images=3, name="minic")
-    _add_gt(root, "mini", {(1, 1), (2, 1)})
-    _add_gt(root, "minib", {(1, 1), (1, 2), (3, 2)})
+    add_mini_gt(root, "mini", {(1, 1), (2, 1)})
+    add_mini_gt(root, "minib", {(1, 1), (1, 2), (3, 2)})
     (root / "minic" / "test" / "000001" / "scene_gt.json").unlink()  # shipped without test GT
     return root
 

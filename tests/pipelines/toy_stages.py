@@ -19,7 +19,7 @@ from bopbench.core.mesh import Mesh, save_ply
 from bopbench.core.rle import mask_to_rle, rle_to_mask
 from bopbench.datasets import writer
 from bopbench.datasets.detections import write_detections
-from bopbench.datasets.types import CameraParams, Detection, GTInstance, ObjectInfo, Target
+from bopbench.datasets.types import CameraParams, Detection, GTInfo, GTInstance, ObjectInfo, Target
 from bopbench.pipelines.nodes import StageSet
 
 H, W = 48, 64
@@ -133,3 +133,24 @@ def make_mini_dataset(root: Path, n_images: int = 6, name: str = "mini") -> Path
     write_detections(ds / "detections" / "sa" / f"sa_{name}-test.json", dets_a)
     write_detections(ds / "detections" / "sb" / f"sb_{name}-test.json", dets_b)
     return root
+
+
+def add_mini_gt(root: Path, name: str, hits: set[tuple[int, int]]) -> None:
+    """GT that the stand-in stages find on the images and objects of ``hits`` (their pose puts the
+    box at the mean point of its mask's depth; make_mini_dataset's masks and depth), and a
+    ``scene_gt_info.json`` beside it (the split then has GT)."""
+    from bopbench.datasets.bop import BopDataset
+
+    ds = BopDataset.open(root, name)
+    for sid in ds.scene_ids:
+        gts = ds.scene_gt(sid)
+        for (im, obj_id) in hits:
+            m = np.zeros((H, W), bool)
+            m[10:30, (5 if obj_id == 1 else 30):(25 if obj_id == 1 else 50) + im] = True
+            pts, _ = depth_to_points(np.full((H, W), 700.0 + 10 * im), K, mask=m)
+            gts[im] = [GTInstance(g.obj_id, g.R, pts.mean(0) if g.obj_id == obj_id else g.t, g.inst_idx)
+                       for g in gts[im]]
+        writer.write_scene_gt(ds.gt_file(sid), gts)
+        infos = {im: [GTInfo((0, 0, 10, 10), (0, 0, 10, 10), 100, 100, 100, 1.0) for _ in insts]
+                 for im, insts in gts.items()}
+        writer.write_scene_gt_info(ds.scene_path(sid) / "scene_gt_info.json", infos)

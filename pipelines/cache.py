@@ -19,6 +19,7 @@ checks the whole cache (``bopbench cache verify [--fix]``).
 """
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import io
 import json
@@ -26,6 +27,7 @@ import logging
 import os
 import shutil
 import tempfile
+import threading
 import zipfile
 from pathlib import Path
 
@@ -37,6 +39,9 @@ from bopbench.core.errors import CacheWriteError, DataError
 DEFAULT_CACHE_DIR = ".bopbench-cache"
 # Metadata field holding the value file's {"bytes": size, "sha256": digest}.
 VALUE_FILE_FIELD = "value_file"
+LOCKS_DIR = ".locks"
+"""Folder of the writers' lock files (``<stripe>.lock``): two processes that write one entry take turns."""
+LOCK_STRIPES = 256
 # Fixed timestamp of the zip members of a value file (np.savez stamps the current time).
 _ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
@@ -86,6 +91,7 @@ class Cache:
 
     def __init__(self, root: Path | str = DEFAULT_CACHE_DIR):
         self.root = Path(root)
+        self._written: dict[tuple[str, int], bytes] = {}  # (key, thread) → the value put_arrays wrote
 
     def __repr__(self) -> str:
         return f"Cache({str(self.root)!r})"
@@ -138,16 +144,52 @@ class Cache:
                                       f"{len(data)} bytes); free space there or give another --cache") from exc
             raise
 
+    @contextlib.contextmanager
+    def _writing(self, key: str):
+        """Hold the lock of ``key``'s stripe (``fcntl.flock`` on ``.locks/<stripe>.lock``: across processes,
+        threads and hosts of a shared file system that supports it) while an entry is written."""
+        import fcntl
+
+        stripe = int(hashlib.sha256(key.encode()).hexdigest()[:8], 16) % LOCK_STRIPES
+        path = self.root / LOCKS_DIR / f"{stripe:03d}.lock"
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fh = open(path, "a+")
+        except OSError as exc:
+            raise CacheWriteError(f"cannot write to the cache folder {self.root}: {exc.strerror or type(exc).__name__} "
+                                  f"(lock file {path.name}); give another --cache") from exc
+        with fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            yield
+
+    def _committed(self, key: str) -> bool:
+        """An intact entry is there already (content-addressed: another writer's is as good; keep it)."""
+        return self._path(key, ".json").is_file() and self.problem(key) is None
+
     def put(self, key: str, arrays: dict[str, np.ndarray] | None, meta: dict) -> None:
         """Store a node's value (``arrays``, may be None) then its metadata (commit point).
 
         With ``arrays=None`` a value written before (:meth:`put_arrays`) is
         the entry's value. The metadata file also records the value file's size and digest.
+        Writers of one key take turns (:meth:`_writing`), and an intact entry another writer
+        committed is kept: two processes writing the same entries never leave a value with
+        another's metadata.
         """
+        mine = self._written.pop((key, threading.get_ident()), None) if arrays is None else None
+        with self._writing(key):
+            if not self._committed(key):
+                self._put(key, arrays, meta, mine)
+
+    def _put(self, key: str, arrays: dict[str, np.ndarray] | None, meta: dict, mine: bytes | None) -> None:
         data = None
         if arrays is not None:
             data = npz_bytes(arrays)
             self._atomic_write(self._path(key, ".npz"), data)
+        elif mine is not None:  # this writer's value, written again if another writer's replaced it meanwhile
+            data = mine
+            path = self._path(key, ".npz")
+            if not path.is_file() or hashlib.sha256(path.read_bytes()).digest() != hashlib.sha256(mine).digest():
+                self._atomic_write(path, mine)
         else:
             try:
                 data = self._path(key, ".npz").read_bytes()
@@ -165,8 +207,13 @@ class Cache:
             raise
 
     def put_arrays(self, key: str, arrays: dict[str, np.ndarray]) -> None:
-        """Store a value without metadata of its own (then call :meth:`put` with ``arrays=None``)."""
-        self._atomic_write(self._path(key, ".npz"), npz_bytes(arrays))
+        """Store a value without metadata of its own (then call :meth:`put` with ``arrays=None``);
+        nothing when an intact entry of ``key`` is committed already."""
+        data = npz_bytes(arrays)
+        with self._writing(key):
+            if not self._committed(key):
+                self._atomic_write(self._path(key, ".npz"), data)
+                self._written[(key, threading.get_ident())] = data
 
     def value_path(self, key: str) -> Path:
         """Where the npz value of ``key`` lives (the cache tests damage it there)."""
@@ -275,7 +322,7 @@ class Cache:
         out: dict[str, dict[str, int]] = {}
         if not self.root.is_dir():
             return out
-        for d in sorted(p for p in self.root.iterdir() if p.is_dir()):
+        for d in sorted(p for p in self.root.iterdir() if p.is_dir() and p.name != LOCKS_DIR):
             files = [f for f in d.iterdir() if f.is_file() and not f.name.startswith(".")]
             out[d.name] = {
                 "entries": sum(1 for f in files if f.suffix == ".json"),

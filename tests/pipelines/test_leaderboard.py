@@ -107,3 +107,26 @@ def test_a_failing_dataset_is_recorded_and_the_others_finish(three_root, tmp_pat
     res = run_leaderboard([_opts(root, tmp_path, ds, cfg, evaluate=False) for ds in ("mini", "minib")])
     assert set(res.runs) == {("mini", "freezev2")}
     assert "sb" in res.errors[("minib", "freezev2")]
+
+
+def test_datasets_argument():
+    from bopbench.core.errors import ConfigError
+    from bopbench.pipelines.bench_datasets import parse_datasets
+
+    assert parse_datasets("core") == ["lmo", "tless", "tudl", "icbin", "itodd", "hb", "ycbv"]
+    assert parse_datasets("lmo, tless,lmo") == ["lmo", "tless"]
+    assert parse_datasets("hopev2,core")[:2] == ["hopev2", "lmo"]
+    with pytest.raises(ConfigError, match="no dataset named"):
+        parse_datasets(" , ")
+
+
+def test_bench_datasets_refuses_before_anything_runs(three_root, tmp_path, capsys):
+    from bopbench.pipelines.cli import main
+
+    args = ["bench", "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache"), "--no-track"]
+    assert main([*args, "--datasets", "mini,nothere", "--bop-root", str(three_root)]) == 2
+    err = capsys.readouterr().err
+    assert "not found under" in err and "nothere" in err
+    assert main([*args, "--datasets", "mini", "--synth-like", "--synth-root", str(tmp_path / "s")]) == 2
+    assert "no synthetic stand-in for mini" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "s").exists()

@@ -189,6 +189,17 @@ def _resources(jobs: list):
     return found.pop()
 
 
+def _warm_code_versions(jobs: list) -> None:
+    """Every stage's code version computed once, before the drivers' threads ask for it: it parses the
+    stages' source with ``ast``, which CPython 3.11 does not do safely in two threads at once (measured:
+    ``SystemError: AST constructor recursion depth mismatch`` failed one of nine drivers)."""
+    from bopbench.pipelines.code_version import stage_code_version
+
+    for registry in {id(o.registry): o.registry for o in jobs}.values():
+        for spec in registry.stages:
+            stage_code_version(spec.name, registry=registry)
+
+
 def run_leaderboard(jobs: list, tracker=None) -> LeaderboardResult:
     """Run every job (a RunOptions per dataset × config) in one DAG per phase (see the module doc).
 
@@ -199,6 +210,7 @@ def run_leaderboard(jobs: list, tracker=None) -> LeaderboardResult:
     if len(set(names)) != len(names):
         raise ConfigError(f"bench --datasets: a dataset × config is listed twice ({', '.join(names)})")
     first = jobs[0]
+    _warm_code_versions(jobs)
     out: dict = {}
     errors: dict = {}
     stops: list = []
@@ -234,7 +246,7 @@ def leaderboard_cells(result: LeaderboardResult) -> list:
             t = r.metrics.get("mean_time", -1.0)
             cells.append(LeaderboardCell(dataset, config, r.label, score,
                                          (lo, hi) if lo is not None and hi is not None else None,
-                                         t if t > 0 else None, name, r.run_id))
+                                         t if t > 0 else None, name, r.run_id, run.eval_skipped is None))
     return cells
 
 

@@ -45,6 +45,11 @@ class LeaderboardCell:
     sec_per_image: float | None
     score_name: str = "AR"
     run_id: str | None = None
+    has_gt: bool | None = None  # whether the dataset has test GT (None: known from the score alone)
+
+    @property
+    def without_gt(self) -> bool:
+        return self.has_gt is False or (self.has_gt is None and self.score is None)
 
 
 @dataclass(frozen=True)
@@ -96,11 +101,14 @@ def _row(cells: dict[str, LeaderboardCell], datasets: tuple[str, ...], with_gt: 
 def leaderboard(cells: list[LeaderboardCell], datasets: list[str] | None = None) -> Leaderboard:
     """The table of ``cells`` (one per dataset × config × ensemble), rows by mean score, best first.
 
-    ``datasets``: the column order (default: sorted). A dataset is "with GT" when any of its cells
-    has a score; the mean of a row is the plain mean of its scores on those datasets.
+    ``datasets``: the column order (default: sorted). A dataset is "submission only" when it has cells
+    and every one is without GT; the others are "with GT" (one that did not run is missing, a dash),
+    and the mean of a row is the plain mean of its scores on those (None when one is missing).
     """
     order = tuple(datasets) if datasets else tuple(sorted({c.dataset for c in cells}))
-    with_gt = tuple(d for d in order if any(c.dataset == d and c.score is not None for c in cells))
+    no_gt = {d for d in order if any(c.dataset == d for c in cells)
+             and all(c.without_gt for c in cells if c.dataset == d)}
+    with_gt = tuple(d for d in order if d not in no_gt)
     by_method: dict[tuple[str, str], dict[str, LeaderboardCell]] = {}
     for c in cells:
         by_method.setdefault((c.config, c.ensemble), {})[c.dataset] = c

@@ -107,6 +107,9 @@ def test_a_failing_dataset_is_recorded_and_the_others_finish(three_root, tmp_pat
     res = run_leaderboard([_opts(root, tmp_path, ds, cfg, evaluate=False) for ds in ("mini", "minib")])
     assert set(res.runs) == {("mini", "freezev2")}
     assert "sb" in res.errors[("minib", "freezev2")]
+    table = leaderboard_table(res)  # a dataset that failed is missing (a dash), not "submission only"
+    assert table.datasets == ("mini", "minib") and table.submission_only == ()
+    assert all(r.mean is None and r.sec_per_image is None for r in table.rows)
 
 
 def test_datasets_argument():

@@ -42,8 +42,10 @@ nav:
       - Configuration and presets: configuration.md
       - Evaluation: evaluation.md
       - Comparisons and uncertainty: comparisons.md
+      - The leaderboard row: leaderboard.md
       - Reports and MLflow: tracking.md
       - Clusters and GPUs: clusters.md
+      - GPU and CPU workers: scaling.md
       - The cache: cache.md
       - Troubleshooting: troubleshooting.md
   - The method:

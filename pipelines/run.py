@@ -34,6 +34,7 @@ from bopbench.core.errors import ConfigError, DataError
 from bopbench.pipelines import dag, interrupts
 from bopbench.pipelines.cache import Cache
 from bopbench.pipelines.config import config_to_dict
+from bopbench.pipelines.gpu_resources import gpu_resources
 from bopbench.pipelines.nodes import NodeContext, StageSet
 from bopbench.pipelines.preflight import check_run_options
 from bopbench.pipelines.provenance import write_provenance
@@ -74,6 +75,7 @@ class RunOptions:
     stages: StageSet = dataclasses.field(default_factory=StageSet)
     run_name: str | None = None
     registry: Registry = REGISTRY  # the stages (tests may add one: Registry.with_stage)
+    executor: object | None = None  # a shared executor (several datasets in one DAG: pipelines.leaderboard)
 
 
 @dataclasses.dataclass
@@ -417,8 +419,9 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     metas: dict[str, dict] = {}
     wall: dict[str, float] = {}
 
-    with Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
-                  progress=opts.progress, on_node=tracker.progress if tracker else None) as ex:
+    with opts.executor or Executor(workers=opts.workers, scheduler=opts.scheduler, threads=opts.threads,
+                                   progress=opts.progress, on_node=tracker.progress if tracker else None,
+                                   resources=gpu_resources(cfg, opts.registry)) as ex:
         # 1. ingestion
         g, ing_keys = dag.ingestion_graph(ctx, ds, det_paths)
         t0 = time.perf_counter()

@@ -139,7 +139,7 @@ class RefinementConfig:
     # camera-facing query point (screening runs take every 2nd of those). 1e-4 and 2: ~40 % less refinement time at
     # equal accuracy (synth default, 20 images, seeds 0/1/2: MSSD < 0.1 d 0.885/0.919/0.905 either way, AR_MSSD
     # 0.859/0.885/0.874 -> 0.865/0.890/0.874; lmo-semireal sam: AR 0.654/0.651/0.644 -> 0.647/0.647/0.646, seed spread
-    # 0.010; 1e-4 alone: lmo AR 0.654 = the paper ICP's)
+    # 0.010; 1e-4 alone: lmo AR 0.654 = that of 1e-6 with stride 1)
     icp_relative_change: float = 1e-4
     icp_source_stride: int = 2
     tau_icp_rel: float = 0.03  # S_ICP threshold, x diameter

@@ -3,7 +3,9 @@
 A real run (the mini dataset, stand-in stages, tracked in a fresh SQLite store) is started in a
 subprocess and sent the signal after a delay; the delays are spread over the run's whole length (start-up,
 the store's creation, the nodes, the evaluation, the MLflow writes, the end), on the threaded
-scheduler and on a LocalCluster. Every time: the exit status is the signal's, no tracked run is left
+scheduler and on a LocalCluster. The killed runs go in a few lanes side by side (a run is mostly
+waiting: each stand-in node sleeps), and the run length the delays are spread over is measured with
+as many uninterrupted runs side by side, so a delay lands at the same fraction of a run. Every time: the exit status is the signal's, no tracked run is left
 RUNNING, the runs are KILLED (or, for a signal after the last safe point, FINISHED and the
 output says so), no exception was swallowed, and the cache has no torn entry; a rerun from that
 cache completes and writes the same results as an uninterrupted run.
@@ -15,6 +17,7 @@ import subprocess
 import sys
 import textwrap
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
@@ -52,6 +55,8 @@ SCRIPT = textwrap.dedent("""
 """)
 N_DELAYS = 16  # threaded scheduler
 N_DELAYS_CLUSTER = 4
+LANES = 3  # runs side by side, threaded scheduler (a run uses about 10 s of CPU and waits as long again)
+LANES_CLUSTER = 2  # a LocalCluster run starts worker processes: more CPU per run
 
 
 def _start(mini_root, work: Path, workers: int) -> subprocess.Popen:
@@ -123,17 +128,38 @@ def _check_resume(mini_root, work: Path, workers: int, want: dict) -> None:
     assert _results(work) == want
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(900)
-@pytest.mark.parametrize("workers,n", [(0, N_DELAYS), (1, N_DELAYS_CLUSTER)], ids=["threads", "local-cluster"])
-def test_signals_end_the_run_killed_wherever_they_land(mini_root, tmp_path, workers, n):
-    length, want = _baseline(mini_root, tmp_path / "baseline", workers)
+def _lane(mini_root, tmp_path: Path, workers: int, cases: list[int], n: int, length: float, want: dict) -> list:
+    """The killed runs ``cases`` one after another; the resume check after the n/3-th and 2n/3-th."""
     seen = []
-    for i in range(n):
+    for i in cases:
         delay = length * (i + 0.5) / n  # spread over the whole run
         sig = signal.SIGTERM if i % 2 == 0 else signal.SIGINT
         work = tmp_path / f"kill{i}"
-        seen.append(_killed_once(mini_root, work, workers, delay, sig))
-        if i in (n // 3, 2 * n // 3) and seen[-1] == "killed":
+        seen.append((i, _killed_once(mini_root, work, workers, delay, sig)))
+        if i in (n // 3, 2 * n // 3) and seen[-1][1] == "killed":
             _check_resume(mini_root, work, workers, want)
+    return seen
+
+
+def _side_by_side(fn, args_list: list[tuple]) -> list:
+    """``fn(*args)`` for each args at once (each in a thread: they wait on subprocesses); errors raise."""
+    with ThreadPoolExecutor(len(args_list)) as pool:
+        futures = [pool.submit(fn, *args) for args in args_list]
+        return [f.result() for f in futures]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(900)
+@pytest.mark.parametrize("workers,n,lanes", [(0, N_DELAYS, LANES), (1, N_DELAYS_CLUSTER, LANES_CLUSTER)],
+                         ids=["threads", "local-cluster"])
+def test_signals_end_the_run_killed_wherever_they_land(mini_root, tmp_path, workers, n, lanes):
+    baselines = _side_by_side(_baseline, [(mini_root, tmp_path / f"baseline{k}", workers) for k in range(lanes)])
+    want = baselines[0][1]
+    assert all(b[1] == want for b in baselines)  # uninterrupted runs side by side agree
+    length = sum(b[0] for b in baselines) / lanes
+    # lane k: cases k, k + lanes, ...: at any moment the lanes' delays lie in different parts of the run
+    lanes_seen = _side_by_side(_lane, [(mini_root, tmp_path, workers, list(range(k, n, lanes)), n, length, want)
+                                       for k in range(lanes)])
+    seen = [what for _, what in sorted(sum(lanes_seen, []))]
+    assert len(seen) == n
     assert seen.count("killed") >= n // 2, seen  # most signals landed inside the work

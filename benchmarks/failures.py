@@ -90,7 +90,6 @@ def main() -> None:
     from bopbench.pipelines.cache import Cache
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.dag import query_key
-    from bopbench.pipelines.nodes import StageSet
     from bopbench.pipelines.threads import pin_threads
     from bopbench.stages.nms import final_poses
     from bopbench.stages.pose_estimation import candidate_pose
@@ -117,7 +116,10 @@ def main() -> None:
             sys.exit(f"no query features of obj {o} in {a.cache} (key {k}): run `bopbench run` with this "
                      "--cache and query config first")
         queries[o] = QueryFeatures.from_arrays(cache.arrays(k))
-    vis, geo = StageSet().backends(cfg)
+    from bopbench.stages.backends import get_geometric, get_visual
+
+    b = cfg.backends
+    vis, geo = get_visual(b.visual, cfg=b), get_geometric(b.geometric, cfg=b)
     cands = candidate_masks({a.segmentation: read_detections(ds.default_detections(a.segmentation))},
                             ds.targets_bop19(), cfg.ingestion, cfg.task)
     images = sorted(cands)[: a.limit_images]

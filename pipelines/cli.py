@@ -355,7 +355,7 @@ def _execute(opts, allow_failures: bool, tracker=None) -> tuple[int, object]:
     """Run, print the table, the CSV paths and the failures; ``(exit status, RunResult)``.
     ``tracker``: the bench's (its parent run holds this run's children), else the run tracks itself."""
     from bopbench.pipelines import run as run_mod
-    from bopbench.pipelines.run import failure_summary, results_table
+    from bopbench.pipelines.cli_text import failure_summary, results_table
 
     run = run_mod.run_benchmark(opts, tracker)
     print()
@@ -392,7 +392,7 @@ def _preflight(a) -> None:
 
 
 def cmd_run(a) -> int:
-    from bopbench.pipelines.run import parse_ensembles
+    from bopbench.pipelines.cli_text import parse_ensembles
 
     _preflight(a)
     if a.segmentation or a.ensembles:
@@ -405,7 +405,7 @@ def cmd_run(a) -> int:
 def _bench_ensembles(a, default: tuple[str, ...] | None) -> list[tuple[str, ...]]:
     """``--ensembles`` as given; ``--segmentation a,b,c`` (or the default) → every non-empty subset
     (a, b, c, a+b, a+c, b+c, a+b+c), capped above MAX_ENSEMBLE_SEGMENTERS (see every_ensemble)."""
-    from bopbench.pipelines.run import every_ensemble, parse_ensembles
+    from bopbench.pipelines.cli_text import every_ensemble, parse_ensembles
 
     if a.ensembles:
         return parse_ensembles(None, a.ensembles)
@@ -433,7 +433,7 @@ def _discover_segmenters(root: Path, dataset: str, models: str | None, command: 
     if not names:
         dirs = ", ".join(f"{d}/<segmenter>/" for d in ds.detection_dirs())
         raise DataError(f"{command} --dataset {dataset}: no detections file found (looked in {dirs} for "
-                        f"'*_{ds.name}-{ds.split_type}*.json', e.g. {ds.detection_pattern('cnos')}); put the BOP "
+                        f"'{ds.detection_pattern('*')}', e.g. {ds.detection_pattern('cnos')}); put the BOP "
                         f"default detections there (https://bop.felk.cvut.cz/datasets/) or give the segmenters "
                         f"with --segmentation a,b (make bench SEGMENTATION=a,b)")
     files = {n: ds.default_detections(n) for n in names}  # several files for one segmenter: an error listing them
@@ -584,8 +584,10 @@ def cmd_eval(a) -> int:
     if a.task in ("segmentation", "detection2d"):
         return _cmd_eval_coco(a)
     from bopbench.datasets.bop import parse_targets
-    from bopbench.evaluation import evaluate, format_table
+    from bopbench.evaluation import format_table
+    from bopbench.evaluation.bootstrap import BootstrapSettings
     from bopbench.evaluation.scores_file import write_toolkit_scores
+    from bopbench.evaluation.scoring import score_estimates
     from bopbench.evaluation.settings import check_metrics
     from bopbench.core.digest import json_safe
 
@@ -597,12 +599,9 @@ def cmd_eval(a) -> int:
     for f, ds, est in inputs:
         targets = (parse_targets(ds.path / a.targets_filename, bop24=a.task == "detection")
                    if a.targets_filename else None)
-        res, matches = evaluate(ds, est, metrics=metrics, task=a.task, workers=a.workers,
-                                progress=not a.json and sys.stderr.isatty(), targets=targets, return_matches=True)
-        if _bootstrap_arg(a.bootstrap):
-            from bopbench.evaluation.bootstrap import BootstrapSettings, score_intervals
-
-            res.update(score_intervals(matches, BootstrapSettings(a.bootstrap, a.bootstrap_seed)))
+        boot = BootstrapSettings(a.bootstrap, a.bootstrap_seed) if _bootstrap_arg(a.bootstrap) else None
+        res = dict(score_estimates(ds, est, metrics=metrics, task=a.task, workers=a.workers, targets=targets,
+                                   progress=not a.json and sys.stderr.isatty(), bootstrap=boot).scores)
         res["results_file"] = str(f)
         if a.eval_path is not None:
             res["scores_file"] = str(write_toolkit_scores(a.eval_path, f, res))

@@ -24,13 +24,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from bopbench.core.errors import DataError
+from bopbench.core.run_record import EVAL_DIR, MATCHES_ARTIFACT, MATCHES_FILE, RESULTS_DIR, ROLE_CHILD, ROLE_TAG
 from bopbench.core.store import sqlite_path
 from bopbench.evaluation.bootstrap import BootstrapSettings, PairedDifference, paired_difference
 from bopbench.evaluation.image_matches import Bop19Matches, Bop24Matches, load_matches, restrict_metrics
 
-MATCHES_FILE = "matches.npz"
-MATCHES_ARTIFACT = "eval/matches.npz"
-ROLE_TAG = "bopbench.role"
 
 
 @dataclass(frozen=True)
@@ -122,7 +120,7 @@ def _find_run(spec: str, src: CompareSources):
     if exp is None:
         raise DataError(f"{spec!r}: not a file or folder, and {src.tracking_uri} has no experiment "
                         f"{src.experiment!r} (pass --experiment)")
-    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{ROLE_TAG}` = 'child'", max_results=50_000)
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`{ROLE_TAG}` = '{ROLE_CHILD}'", max_results=50_000)
     hits = [r for r in runs if r.info.run_id == spec]
     hits = hits or [r for r in runs if r.info.run_id.startswith(spec) or r.info.run_name == spec]
     if len(hits) != 1:
@@ -138,12 +136,12 @@ def _from_mlflow(spec: str, src: CompareSources, tmp: Path) -> ResolvedRun:
     client, run = _find_run(spec, src)
     rid = run.info.run_id
     label = run.info.run_name or rid[:8]
-    names = {a.path for a in client.list_artifacts(rid, "eval")}
+    names = {a.path for a in client.list_artifacts(rid, EVAL_DIR)}
     if MATCHES_ARTIFACT in names:
         local = client.download_artifacts(rid, MATCHES_ARTIFACT, str(tmp))
         seg = {k: run.data.metrics[k] for k in SEG_KEYS if k in run.data.metrics} or None
         return ResolvedRun(label, f"run {rid[:12]}", load_matches(Path(local)), seg=seg)
-    csvs = sorted(a.path for a in client.list_artifacts(rid, "results") if a.path.endswith(".csv"))
+    csvs = sorted(a.path for a in client.list_artifacts(rid, RESULTS_DIR) if a.path.endswith(".csv"))
     if not csvs:
         raise DataError(f"run {rid}: no {MATCHES_ARTIFACT} and no results CSV artifact to evaluate")
     local = Path(client.download_artifacts(rid, csvs[0], str(tmp)))

@@ -29,7 +29,7 @@ import numpy as np
 
 from bopbench.pipelines.cache import digest, file_digest, node_key
 from bopbench.pipelines.code_version import stage_code_version
-from bopbench.pipelines.nodes import NodeContext, NodeSpec
+from bopbench.pipelines.nodes import NodeContext, NodeSpec, run_node
 from bopbench.pipelines.registry import REGISTRY, Registry
 from bopbench.stages.config import MethodConfig
 from bopbench.stages.segmentation_ingestion import candidate_digest
@@ -69,7 +69,7 @@ def ingestion_graph(ctx: NodeContext, ds, det_paths: dict[str, Path]) -> tuple[d
     graph, keys = {}, {}
     for seg, path in sorted(det_paths.items()):
         k = ingestion_key(ds, seg, path, ctx.cfg)
-        graph[k] = (REGISTRY.spec("ingestion").node, ctx, NodeSpec(k, seg, arg=str(path)))
+        graph[k] = (run_node, ctx, NodeSpec(k, seg, arg=str(path), stage="ingestion"))
         keys[seg] = k
     return graph, keys
 
@@ -87,7 +87,7 @@ def query_graph(ctx: NodeContext, ds, obj_ids) -> tuple[dict, dict[int, str]]:
     graph, keys = {}, {}
     for obj_id in sorted(set(int(o) for o in obj_ids)):
         k = query_key(ds, obj_id, ctx.cfg)
-        graph[k] = (REGISTRY.spec("query_caching").node, ctx, NodeSpec(k, obj_id))
+        graph[k] = (run_node, ctx, NodeSpec(k, obj_id, stage="query_caching"))
         keys[obj_id] = k
     return graph, keys
 
@@ -134,6 +134,11 @@ class ImageKeys:
     image_nodes: tuple  # ((stage, key), ...): the image's per-image stages (nms)
     query: tuple  # the query keys it reads
     cand_stages: tuple  # the per-candidate stages, in registry order
+
+    @property
+    def final(self) -> str:
+        """The key of the node whose value is the image's final poses (the last per-image stage)."""
+        return self.image_nodes[-1][1]
 
     @property
     def nms(self) -> str:
@@ -196,9 +201,11 @@ def add_image_nodes(graph: dict, ctx: NodeContext, ik: ImageKeys, query_keys: di
         for spec in registry.per_candidate():
             k = c.key(spec.name)
             if k not in graph:
-                graph[k] = (spec.node, ctx, NodeSpec(k, im, refs, qk, str(c.index)), *[c.key(d) for d in spec.deps])
+                graph[k] = (run_node, ctx, NodeSpec(k, im, refs, qk, str(c.index), spec.name),
+                            *[c.key(d) for d in spec.deps])
     for spec in registry.per_image():
         k = dict(ik.image_nodes)[spec.name]
         refs = (("candidates", ik.candidates),) + tuple((f"{d}:{c.index}", c.key(d)) for d in spec.deps
                                                          for c in ik.cands)
-        graph[k] = (spec.node, ctx, NodeSpec(k, im, refs), *[c.key(d) for d in spec.deps for c in ik.cands])
+        graph[k] = (run_node, ctx, NodeSpec(k, im, refs, stage=spec.name),
+                    *[c.key(d) for d in spec.deps for c in ik.cands])

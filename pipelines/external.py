@@ -15,7 +15,6 @@ Every file is read and checked before anything is tracked: a bad file is an erro
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 from bopbench.core.errors import ConfigError
@@ -92,12 +91,11 @@ def track_results(opts: TrackOptions) -> tuple[list[ExternalResult], Tracker]:
     """Evaluate and track every results file of ``opts``; the results and the tracker (its
     ``parent_run_id``, ``error``). The evaluation files are written under
     ``OUT/external/<dataset>/<method>/`` first, so a tracking failure loses nothing."""
-    from bopbench.evaluation import evaluate
-    from bopbench.evaluation.bootstrap import BootstrapSettings, score_intervals
-    from bopbench.evaluation.image_matches import save_matches
-    from bopbench.core.digest import json_safe
-    from bopbench.pipelines.run import MATCHES_FILE, score_metrics
+    from bopbench.core.run_record import evaluation_artifacts
+    from bopbench.evaluation.bootstrap import BootstrapSettings
+    from bopbench.evaluation.scoring import score_estimates, score_metrics
 
+    boot = BootstrapSettings(opts.bootstrap, opts.bootstrap_seed, opts.ci_level) if opts.bootstrap else None
     inputs = _inputs(opts)
     uri, artifact_dir = store_location(opts)
     names = sorted({m for _, m, _, _ in inputs})
@@ -114,23 +112,15 @@ def track_results(opts: TrackOptions) -> tuple[list[ExternalResult], Tracker]:
                       "dataset_root": str(Path(opts.dataset_root).resolve()), "split": ds.split, "task": opts.task,
                       "metrics_evaluated": ",".join(opts.metrics) if opts.metrics else "default"}
             tracker.open_child(key, f"{ds.name}-{method}", tags, params)
-            scores, matches = evaluate(ds, table, metrics=opts.metrics, task=opts.task, workers=1, progress=False,
-                                       return_matches=True)
-            if opts.bootstrap:
-                scores = {**scores, **score_intervals(matches, BootstrapSettings(opts.bootstrap, opts.bootstrap_seed,
-                                                                                 opts.ci_level))}
-            ev = json_safe({**scores, "results_file": str(f)})
+            scored = score_estimates(ds, table, metrics=opts.metrics, task=opts.task, bootstrap=boot)
             out = Path(opts.out_dir) / "external" / ds.name / method
-            out.mkdir(parents=True, exist_ok=True)
-            (out / "evaluation.json").write_text(json.dumps(ev, indent=2))
-            save_matches(out / MATCHES_FILE, matches)
+            ev = scored.with_fields(results_file=str(f)).write(out)
             metrics = score_metrics(ev)
             mean_time = float(ev.get("mean_time", -1.0))
             metrics.update({"mean_time": mean_time, "fps": 1.0 / mean_time if mean_time > 0 else 0.0,
                             "n_images": float(len(set(zip(table.scene_id.tolist(), table.im_id.tolist())))),
                             "n_estimates": float(len(table.scene_id))})
-            run_id = tracker.finish_child(key, metrics, [(f, "results"), (out / "evaluation.json", "eval"),
-                                                         (out / MATCHES_FILE, "eval")])
+            run_id = tracker.finish_child(key, metrics, evaluation_artifacts(f, out))
             results.append(ExternalResult(f, method, ds.name, out, metrics, ev, run_id))
     return results, tracker
 

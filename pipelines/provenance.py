@@ -22,16 +22,18 @@ def provenance_path(csv_path: Path) -> Path:
     return Path(csv_path).with_name(Path(csv_path).name + PROVENANCE_SUFFIX)
 
 
-def _image_rows(cache, stages, ik, cands: tuple) -> list[tuple[int, str, int]]:
+def _image_rows(cache, registry, ik, cands: tuple) -> list[tuple[int, str, int]]:
     """``[(obj_id, segmenter, det_index)]`` of one image's final poses, in the NMS output's order."""
-    v = cache.arrays(ik.nms)
+    v = cache.arrays(ik.final)
+    decode = registry.spec("refinement").result.from_arrays
     refined = {}
     for i, ck in enumerate(ik.cands):
         k = ck.key("refinement")
         if not cache.has(k):
             continue
         try:
-            refined[i] = stages.pose_of(stages.refined_from_arrays(cache.arrays(k)))
+            p = decode(cache.arrays(k))
+            refined[i] = (p.R, p.t, p.s_final)
         except (KeyError, ValueError, IndexError):  # a skipped candidate has no pose
             continue
     rows = []
@@ -44,14 +46,14 @@ def _image_rows(cache, stages, ik, cands: tuple) -> list[tuple[int, str, int]]:
     return rows
 
 
-def write_provenance(res, cache, stages, cands_by_image: dict) -> dict[str, float]:
+def write_provenance(res, cache, registry, cands_by_image: dict) -> dict[str, float]:
     """Write the sidecar of one ensemble's CSV; returns ``{pose_share_<segmenter>: share of its poses}``."""
     entries = []
     for im in cands_by_image:  # the run's images, in the CSV's order
         ik = res.image_keys.get(im)
         if im not in res.image_times or isinstance(ik, str) or ik is None:  # failed images have no rows
             continue
-        for obj, seg, det in _image_rows(cache, stages, ik, cands_by_image[im]):
+        for obj, seg, det in _image_rows(cache, registry, ik, cands_by_image[im]):
             entries.append({"row": len(entries), "scene_id": int(im[0]), "im_id": int(im[1]), "obj_id": obj,
                             "segmenter": seg, "det_index": det})
     path = provenance_path(res.csv_path)

@@ -1,47 +1,47 @@
-"""One invocation of the harness: dataset × ensembles × one config → CSVs, evaluation, tracking.
+"""The driver of one invocation: dataset × ensembles × one config → CSVs, evaluation, tracking.
 
 :func:`run_benchmark` is what ``bopbench run`` and ``bopbench bench`` call:
 
 1. resolve the detection file of every segmenter of every ensemble;
-2. ingestion graph (a node per segmenter) → per image and ensemble, the union of the
-   candidates is stored as a content-addressed ``candidates-<digest>`` entry;
+2. ingestion graph (a node per segmenter) → per image and ensemble, the ``candidates`` stage (the
+   union of its segmenters' candidates, declared in the registry) is stored as a content-addressed
+   ``candidates-<digest>`` entry;
 3. query-caching graph (a node per object that has candidates);
 4. online graph (per candidate mask: target features → matching → refinement; per image
    and ensemble: NMS) for all ensembles at once (nodes with the same key are shared);
 5. per ensemble: the BOP results CSV (``time`` = segmentation + pose seconds of the image)
-   is written first, then the evaluation, then the MLflow child run (a tracking failure
-   is reported and loses nothing).
+   is written first, then the evaluation (:func:`bopbench.evaluation.scoring.score_estimates`), then
+   the MLflow child run (a tracking failure is reported and loses nothing).
 
-Outputs per ensemble go to ``out/<dataset>/<config>/<ensemble>/`` (``<config>-detection`` for the
-6D detection task):
-``<method>_<dataset>-test.csv``, ``evaluation.json``, ``config.json``, ``failures.json``. The method
-part names the config and the ensemble (``freezev2-cnos+sam6d_tless-test.csv``, see
-:func:`results_method`), so the CSVs of one bench never collide in one folder or on submission.
+The stages are the declarations of ``RunOptions.registry``; the output files are written by
+:mod:`bopbench.pipelines.outputs` (their layout there and in :mod:`bopbench.core.run_record`); the
+argument parsing and the printed tables are the CLI's (:mod:`bopbench.pipelines.cli_text`, re-exported here).
 """
 from __future__ import annotations
 
 import dataclasses
-import json
-import re
 import time
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
 
-from bopbench.core.digest import json_safe
 from bopbench.core.errors import ConfigError, DataError
 from bopbench.pipelines import dag, interrupts
 from bopbench.pipelines.cache import Cache
-from bopbench.pipelines.config import config_to_dict
-from bopbench.pipelines.nodes import NodeContext, StageSet
+from bopbench.pipelines.cli_text import (MAX_ENSEMBLE_SEGMENTERS, every_ensemble, failure_summary,  # noqa: F401
+                                         parse_ensembles, results_table)
+from bopbench.pipelines.nodes import NodeContext
+from bopbench.pipelines.outputs import (ensemble_dir, ensemble_label, results_method,  # noqa: F401
+                                        write_ensemble_files, write_evaluation)
 from bopbench.pipelines.preflight import check_run_options
 from bopbench.pipelines.provenance import write_provenance
 from bopbench.pipelines.registry import REGISTRY, Registry
 from bopbench.pipelines.scheduling import Executor
+from bopbench.evaluation.scoring import score_estimates, score_metrics  # noqa: F401  (score_metrics: re-export)
 from bopbench.stages.config import MethodConfig
+from bopbench.stages.stage_registry import call_stage
 
-MATCHES_FILE = "matches.npz"  # per-image matching results beside evaluation.json
+from bopbench.core.run_record import MATCHES_FILE  # noqa: E402,F401  (the run record owns the file names)
 
 
 @dataclasses.dataclass
@@ -71,9 +71,8 @@ class RunOptions:
     scheduler: str | None = None
     threads: int | None = None
     progress: bool = True
-    stages: StageSet = dataclasses.field(default_factory=StageSet)
     run_name: str | None = None
-    registry: Registry = REGISTRY  # the stages (tests may add one: Registry.with_stage)
+    registry: Registry = REGISTRY  # the stage declarations (tests may add one: Registry.with_stage / replacing)
 
 
 @dataclasses.dataclass
@@ -125,15 +124,6 @@ class RunResult:
         return sum(len(r.failed) for r in self.results)
 
 
-def ensemble_label(ensemble: tuple[str, ...]) -> str:
-    return "+".join(ensemble)
-
-
-def results_method(config_label: str, ensemble: tuple[str, ...]) -> str:
-    """The method part of an ensemble's results file name: ``<config>-<seg1>+<seg2>...``."""
-    return f"{config_label}-{ensemble_label(ensemble)}"
-
-
 def check_result_names(opts: "RunOptions") -> None:
     """ConfigError, before anything runs, for a config or segmenter name that the results file
     name ``<config>-<ensemble>_<dataset>-<split>.csv`` cannot carry (the toolkit's
@@ -145,50 +135,6 @@ def check_result_names(opts: "RunOptions") -> None:
         check_name_part(s, "segmenter name")
     if opts.ensembles:  # the dataset part too
         results_filename(results_method(opts.config_label or opts.cfg.name, opts.ensembles[0]), opts.dataset)
-
-
-def parse_ensembles(segmentation: str | None, ensembles: str | None) -> list[tuple[str, ...]]:
-    """``--segmentation a,b`` → ``[("a","b")]``; ``--ensembles "a;b;a,b"`` → three ensembles."""
-    if segmentation and ensembles:
-        raise ConfigError("--segmentation and --ensembles: give one or the other")
-    text = ensembles if ensembles else segmentation
-    if not text:
-        raise ConfigError("no segmentation given: use --segmentation a,b or --ensembles 'a;b;a,b'")
-    out = []
-    for part in text.split(";"):
-        names = tuple(n.strip() for n in part.split(",") if n.strip())
-        if not names:
-            raise ConfigError(f"--ensembles {text!r}: empty ensemble")
-        if len(set(names)) != len(names):
-            raise ConfigError(f"ensemble {part!r}: a segmenter is listed twice")
-        if names not in out:
-            out.append(names)
-    return out
-
-
-from bopbench.pipelines.ensembles import MAX_ENSEMBLE_SEGMENTERS  # noqa: E402  (the parser's limit, defined once)
-
-
-def every_ensemble(segmenters: tuple[str, ...], all_ensembles: bool = False) -> tuple[list[tuple[str, ...]], str | None]:
-    """Every non-empty subset of ``segmenters`` (2^K - 1), singles first, then pairs, ..., the union.
-
-    A union of segmenters that already ran costs only its NMS (its masks' nodes are the
-    members' nodes), so by default a bench compares them all. Above
-    :data:`MAX_ENSEMBLE_SEGMENTERS` segmenters (unless ``all_ensembles``) only the singles and
-    the full union are returned, with a note saying so (second item; None otherwise).
-
-    ``("a", "b", "c")`` -> ``[(a,), (b,), (c,), (a, b), (a, c), (b, c), (a, b, c)]``.
-    """
-    import itertools
-
-    names = tuple(dict.fromkeys(segmenters))
-    k = len(names)
-    if k > MAX_ENSEMBLE_SEGMENTERS and not all_ensembles:
-        note = (f"{k} segmenters would make {2 ** k - 1} ensembles (every non-empty subset); running each "
-                f"alone and their union ({k + 1} ensembles). Pass --all-ensembles to run every subset, or "
-                f"--ensembles 'a;b;a,b' to pick them.")
-        return [(s,) for s in names] + [names], note
-    return [c for size in range(1, k + 1) for c in itertools.combinations(names, size)], None
 
 
 def find_detections(ds, segmenter: str, explicit: dict[str, Path], cache_dir: Path | str | None = None) -> Path:
@@ -226,75 +172,11 @@ def check_config(cfg: MethodConfig) -> None:
                           f"(set both, e.g. --set query.photometric=standardize target.photometric=standardize)")
 
 
-def _union_candidates(per_seg: list, task: str):
-    """Union of one image's per-segmenter ImageCandidates (no merging), as candidate_masks orders it."""
-    first = per_seg[0]
-    cands = [c for ic in per_seg for c in ic.candidates]
-    segs = sorted({c.segmenter for c in cands})
-    cands.sort(key=lambda c: (c.obj_id, segs.index(c.segmenter)))  # stable: keeps score order
-    if task == "localization":
-        obj_ids, inst = first.obj_ids, first.inst_counts
-    else:
-        obj_ids = np.array(sorted({int(o) for ic in per_seg for o in ic.obj_ids}), np.int64)
-        inst = -np.ones(len(obj_ids), np.int64)
-    by_seg = tuple(sorted(p for ic in per_seg for p in ic.seg_time_by_segmenter))
-    known = [v for _, v in by_seg if v >= 0]
-    return dataclasses.replace(first, candidates=tuple(cands), obj_ids=obj_ids, inst_counts=inst,
-                               seg_time=float(sum(known)) if known else -1.0, seg_time_by_segmenter=by_seg)
-
-
 def _selected_images(all_images: list[tuple[int, int]], limit: int | None) -> list[tuple[int, int]]:
     images = sorted(all_images)
     if limit is not None:  # >= 1 (preflight.check_run_options)
         images = images[:limit]
     return images
-
-
-def _evaluate(ds, estimates, opts: RunOptions, images: list[tuple[int, int]], all_images: int):
-    """``(scores, matches)``: the BOP scores of ``estimates`` on the bench's images and the
-    per-image matching results the bootstrap intervals are drawn from."""
-    from bopbench import evaluation as ev
-
-    return ev.evaluate(ds, estimates, metrics=tuple(opts.metrics), task=opts.cfg.task, workers=1, progress=False,
-                       images=images if len(images) < all_images else None, return_matches=True)
-
-
-def _with_intervals(scores: dict, matches, opts: RunOptions, out: Path) -> dict:
-    """``scores`` plus the bootstrap intervals (``<score>_ci_low`` / ``_ci_high``, ``ci``);
-    the matching results are saved beside the evaluation as ``matches.npz`` (what
-    ``bopbench compare`` reads). ``opts.bootstrap == 0``: no intervals, the file still written."""
-    from bopbench.evaluation.bootstrap import BootstrapSettings, score_intervals
-    from bopbench.evaluation.image_matches import save_matches
-
-    save_matches(out / MATCHES_FILE, matches)
-    if not opts.bootstrap:
-        return scores
-    t0 = time.perf_counter()
-    ci = score_intervals(matches, BootstrapSettings(opts.bootstrap, opts.bootstrap_seed, opts.ci_level))
-    ci["ci"]["seconds"] = time.perf_counter() - t0
-    return {**scores, **ci}
-
-
-def score_metrics(evaluation: dict) -> dict[str, float]:
-    """The tracked metrics of an evaluation (JSON-safe dict): AR/AP family with their intervals
-    (``<score>_ci_low`` / ``_ci_high``), ``recall_obj_<id>`` with theirs."""
-    metrics: dict[str, float] = {}
-    from bopbench.evaluation import SCORE_NAMES
-
-    for k in SCORE_NAMES["localization"] + SCORE_NAMES["detection"]:
-        if k in evaluation and evaluation[k] is not None:
-            metrics[k] = float(evaluation[k])
-        for b in ("ci_low", "ci_high"):
-            if evaluation.get(f"{k}_{b}") is not None:
-                metrics[f"{k}_{b}"] = float(evaluation[f"{k}_{b}"])
-    obj_ci = (evaluation.get("ci") or {}).get("per_object") or {}
-    for obj_id, rec in (evaluation.get("per_object") or {}).items():
-        if rec is not None:
-            metrics[f"recall_obj_{obj_id}"] = float(rec)
-            lo, hi = obj_ci.get(obj_id, (None, None))
-            if lo is not None and np.isfinite(lo):
-                metrics[f"recall_obj_{obj_id}_ci_low"], metrics[f"recall_obj_{obj_id}_ci_high"] = lo, hi
-    return metrics
 
 
 SPREAD_STATS = ("p50", "p90", "max")
@@ -350,12 +232,13 @@ def _ensemble_candidates(opts: RunOptions, ds, cache: Cache, per_seg: dict, imag
     cand_objs: dict[str, set[int]] = {}
     cand_lists: dict[str, tuple] = {}
     seg_times: dict = {}
+    union = opts.registry.spec("candidates")  # keyed by its content: computed here, stored by content key
     for ens in opts.ensembles:
         if tracker:  # the child run starts with its ensemble
             tracker.open_child(*_child_run(opts, ds, ens, label_cfg))
         cand_keys[ens] = {}
         for im in images:
-            u = _union_candidates([per_seg[s][im] for s in ens], opts.cfg.task)
+            u = call_stage(union, {"ingestion": [per_seg[s][im] for s in ens], "cfg": opts.cfg}.__getitem__, opts.cfg)
             arrays = u.to_arrays()
             # the key covers what the online stages read (the masks, objects, counts),
             # not the segmentation times, which only enter the CSV's time column
@@ -411,7 +294,7 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
     ds = BopDataset.open(Path(opts.bop_root), opts.dataset, opts.split, models=opts.models)
     cache = Cache(opts.cache_dir)
     ctx = NodeContext(str(Path(opts.bop_root).resolve()), ds.name, ds.split, str(Path(opts.cache_dir).resolve()),
-                      cfg, opts.stages, models=opts.models)
+                      cfg, opts.registry, models=opts.models)
     segmenters = sorted({s for e in opts.ensembles for s in e})
     det_paths = {s: find_detections(ds, s, opts.detections, opts.cache_dir) for s in segmenters}
     metas: dict[str, dict] = {}
@@ -427,7 +310,8 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
         bad = [f"{s}: {metas[k]['reason']}" for s, k in ing_keys.items() if not metas[k]["ok"]]
         if bad:
             raise DataError("segmentation ingestion failed: " + "; ".join(bad))
-        per_seg = {s: opts.stages.candidates_from_arrays(cache.arrays(k)) for s, k in ing_keys.items()}
+        decode = opts.registry.spec("ingestion").result.from_arrays
+        per_seg = {s: decode(cache.arrays(k)).by_image for s, k in ing_keys.items()}
         all_images = sorted({im for c in per_seg.values() for im in c})
         images = _selected_images(all_images, opts.limit_images)
 
@@ -457,7 +341,7 @@ def _run_benchmark(opts: RunOptions, tracker) -> RunResult:
         r = _collect(ran, ens, img_keys[ens], evaluate=opts.evaluate and no_gt is None)
         results.append(r)
         by_image = {im: cands.lists[cands.keys[ens][im]] for im in images}
-        r.metrics.update(write_provenance(r, cache, opts.stages, by_image))  # which segmenter gave each pose
+        r.metrics.update(write_provenance(r, cache, opts.registry, by_image))  # which segmenter gave each pose
         _score_masks(r, by_image, ds, opts, gt_coco)
         if tracker:  # a tracking failure is recorded; the CSVs and JSONs are on disk already
             from bopbench.pipelines.tracking import child_artifacts
@@ -542,16 +426,13 @@ def _collect(ran: _Ran, ens: tuple[str, ...], keys: dict, evaluate: bool = True)
     interrupts.check()  # safe points: before the ensemble's files, before its evaluation
     cfg = ran.opts.cfg
     label = ensemble_label(ens)
-    # localization and detection results of one config do not overwrite each other
-    out = (Path(ran.opts.out_dir) / ran.ds.name / (ran.label_cfg if cfg.task == "localization"
-                                                    else f"{ran.label_cfg}-detection") / label)
-    out.mkdir(parents=True, exist_ok=True)
+    out = ensemble_dir(ran.opts.out_dir, ran.ds.name, ran.label_cfg, cfg.task, ens)
     tally = _Tally([s.name for s in ran.opts.registry.online()])
     for im in ran.images:
         _tally_image(ran, ens, im, keys[im], tally)
     for m in [ran.metas[ran.ing_keys[s]] for s in ens] + [ran.metas[ran.q_keys[o]] for o in tally.used_q]:
         tally.count(m)
-    csv_path = _write_outputs(ran, ens, out, tally)
+    csv_path = write_ensemble_files(out, ran.ds, ran.label_cfg, ens, tally.estimates, cfg, tally.failed)
     metrics, timing = _ensemble_metrics(ran, ens, tally)
     res = EnsembleResult(ens, label, out, csv_path, len(ran.images), len(tally.estimates), tally.failed,
                          tally.skipped, None, metrics, tally.times, image_keys=dict(keys))
@@ -578,9 +459,10 @@ def _tally_image(ran: _Ran, ens, im, ik, tally: _Tally) -> None:
             sec_s += float(m.get("seconds", 0.0))
             tally.count(m)
         tally.img_stage_sec.setdefault(s, []).append(sec_s)
-    tally.skipped += sum(1 for k in ik.online()["target_features"] if ran.metas[k].get("skipped"))
+    first = ran.opts.registry.per_candidate()[0].name  # where a candidate is skipped
+    tally.skipped += sum(1 for k in ik.online()[first] if ran.metas[k].get("skipped"))
     tally.used_q.update(int(o) for o, k in ran.q_keys.items() if k in ik.query)
-    m = ran.metas[ik.nms]
+    m = ran.metas[ik.final]
     if not m["ok"]:
         tally.failed[im] = f"{m.get('failed_stage', 'nms')}: {m.get('reason', '')}"
         return
@@ -590,22 +472,10 @@ def _tally_image(ran: _Ran, ens, im, ik, tally: _Tally) -> None:
     st = ran.seg_times[(ens, im)]
     t_img = pose_time + (st if st >= 0 else 0.0)
     tally.times[im] = t_img
-    v = ran.cache.arrays(ik.nms)
+    v = ran.cache.arrays(ik.final)
     for j in range(len(v["obj_id"])):
         tally.estimates.append(Estimate(scene_id=im[0], im_id=im[1], obj_id=int(v["obj_id"][j]),
                                         score=float(v["score"][j]), R=v["R"][j], t=v["t"][j], time=t_img))
-
-
-def _write_outputs(ran: _Ran, ens, out: Path, tally: _Tally) -> Path:
-    """The results CSV, ``config.json`` and ``failures.json`` of one ensemble; returns the CSV's path."""
-    from bopbench.datasets.results import results_filename, write_results_csv
-
-    csv_path = out / results_filename(results_method(ran.label_cfg, ens), ran.ds.name, ran.ds.split_type)
-    write_results_csv(csv_path, tally.estimates)
-    (out / "config.json").write_text(json.dumps(config_to_dict(ran.opts.cfg), indent=2))
-    (out / "failures.json").write_text(json.dumps(
-        {f"{s}/{i}": r for (s, i), r in sorted(tally.failed.items())}, indent=2))
-    return csv_path
 
 
 def _ensemble_metrics(ran: _Ran, ens, tally: _Tally) -> tuple[dict[str, float], dict]:
@@ -633,7 +503,7 @@ def _ensemble_metrics(ran: _Ran, ens, tally: _Tally) -> tuple[dict[str, float], 
     timing = {s: time_spread(v) for s, v in tally.img_stage_sec.items()}
     timing["total"] = time_spread(times.values())
     for s, sp in timing.items():
-        name = "time" if s == "total" else f"sec_per_image_{s}"
+        name = "time" if s == "total" else reg.spec(s).info.metric
         metrics.update({f"{name}_{k}": sp[k] for k in SPREAD_STATS})
     return metrics, timing
 
@@ -641,50 +511,14 @@ def _ensemble_metrics(ran: _Ran, ens, tally: _Tally) -> tuple[dict[str, float], 
 def _evaluate_into(res: EnsembleResult, ran: _Ran, estimates: list, timing: dict) -> None:
     """Evaluate one ensemble's estimates into ``res`` (evaluation.json, matches, score metrics);
     a failure is recorded in ``res.errors`` (the CSV is on disk: report, do not lose it)."""
+    from bopbench.evaluation.bootstrap import BootstrapSettings
+
+    o = ran.opts
     try:
-        ev, matches = _evaluate(ran.ds, estimates, ran.opts, ran.images, ran.n_all)
-        ev = _with_intervals(ev, matches, ran.opts, res.out_dir)
-        ev["timing"] = {"fps": res.metrics["fps"], "mean_time": res.metrics["mean_time"], "per_image_seconds": timing}
-        res.evaluation = json_safe(ev)
-        (res.out_dir / "evaluation.json").write_text(json.dumps(res.evaluation, indent=2))
+        ev = score_estimates(ran.ds, estimates, metrics=tuple(o.metrics), task=o.cfg.task,
+                             images=ran.images if len(ran.images) < ran.n_all else None,
+                             bootstrap=BootstrapSettings(o.bootstrap, o.bootstrap_seed, o.ci_level) if o.bootstrap else None)
+        res.evaluation = write_evaluation(res.out_dir, ev, timing, res.metrics)
         res.metrics.update(score_metrics(res.evaluation))
     except Exception as exc:
         res.errors.append(f"evaluation failed: {type(exc).__name__}: {exc}")
-
-
-def failure_summary(run: RunResult) -> str:
-    """Readable lines: how many images failed, and why (grouped by reason)."""
-    lines = []
-    for r in run.results:
-        if not r.failed and not r.skipped_candidates:
-            continue
-        # group by the reason with its numbers and candidate provenance masked
-        reasons = Counter(re.sub(r"\d+", "#", reason.split(" [candidate")[0])[:200] for reason in r.failed.values())
-        lines.append(f"{r.label}: {len(r.failed)} of {r.n_images} images failed"
-                     + (f", {r.skipped_candidates} candidates skipped" if r.skipped_candidates else ""))
-        for reason, count in reasons.most_common(8):
-            lines.append(f"    {count} x {reason}")
-    return "\n".join(lines)
-
-
-def results_table(run: RunResult) -> str:
-    """The ensemble comparison table: AR (or AP) and FPS per ensemble."""
-    detection = any("AP" in r.metrics for r in run.results)
-    cols = ["AP", "AP_MSSD", "AP_MSPD"] if detection else ["AR", "AR_VSD", "AR_MSSD", "AR_MSPD"]
-    main = cols[0]
-    if any("segAP" in r.metrics for r in run.results):  # the masks' BOP22 segmentation AP
-        cols.append("segAP")
-    head = f"{'ensemble':<28} {'images':>6} {'failed':>6} " + " ".join(f"{c:>8}" for c in cols) + \
-           f" {main + ' 95% CI':>15} {'time/img':>9} {'p90':>7} {'max':>7} {'FPS':>7}"
-    lines = [head, "-" * len(head)]
-    for r in run.results:
-        vals = " ".join(f"{r.metrics[c]:8.3f}" if c in r.metrics else f"{'-':>8}" for c in cols)
-        lo, hi = r.metrics.get(f"{main}_ci_low"), r.metrics.get(f"{main}_ci_high")
-        ci = f"[{lo:.3f}, {hi:.3f}]" if lo is not None and hi is not None else "-"
-        lines.append(f"{r.label:<28} {r.n_images:6d} {len(r.failed):6d} {vals} {ci:>15} "
-                     f"{r.metrics['mean_time']:9.3f} {r.metrics.get('time_p90', 0.0):7.3f} "
-                     f"{r.metrics.get('time_max', 0.0):7.3f} {r.metrics['fps']:7.2f}")
-    if any(f"{main}_ci_low" in r.metrics for r in run.results):
-        lines.append(f"({main} 95% CI: percentile bootstrap over the images; time/img: mean seconds per image "
-                     "(FPS = 1 / it), p90 / max over the images)")
-    return "\n".join(lines)

@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import html
 
+from bopbench.core.run_record import EXTERNAL_TAG
 from bopbench.reports.runs import RunRecord, unique_labels
-
-EXTERNAL_TAG = "bopbench.external"
 
 
 def external_runs(runs: list[RunRecord]) -> list[RunRecord]:

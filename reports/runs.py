@@ -19,17 +19,15 @@ from dataclasses import dataclass, field
 
 from bopbench.core.errors import BopbenchError
 from bopbench.core.stage_names import per_image_stages, stage_name
+from bopbench.core.run_record import (EVAL_DIR, MATCHES_ARTIFACT, PARENT_TAG, RECALL_PREFIX, RESULTS_DIR,  # noqa: F401
+                                      ROLE_CHILD, ROLE_TAG)
 from bopbench.core.store import sqlite_path, store_lock
-
-ROLE_TAG = "bopbench.role"
-PARENT_TAG = "mlflow.parentRunId"
 
 STAGES: tuple[str, ...] = tuple(s.name for s in per_image_stages())
 """Stages whose ``sec_per_image_<stage>`` metrics make up the stage-time breakdown (the
 ``per_image`` stages of :data:`bopbench.core.stage_names.STAGE_NAMES`)."""
 
 QUERY_CACHING_METRIC = stage_name("query_caching").metric  # sec_per_object_query_caching
-RECALL_PREFIX = "recall_obj_"
 DETECTION_TASKS = ("detection", "bop24")
 """``task`` tag values whose runs report AP (BOP24 6D detection) instead of AR."""
 MISSING = "—"
@@ -199,7 +197,7 @@ def _finite_metrics(metrics: dict) -> dict[str, float]:
 
 
 def _filter_string(runs_filter: str | None) -> str:
-    base = f"tags.`{ROLE_TAG}` = 'child'"
+    base = f"tags.`{ROLE_TAG}` = '{ROLE_CHILD}'"
     if runs_filter is None or not runs_filter.strip():
         return base
     f = runs_filter.strip()
@@ -304,7 +302,7 @@ def download_results_csv(tracking_uri: str, run_id: str, dst_dir) -> "Path":
 
     try:
         client = reader_client(tracking_uri)
-        listed = client.list_artifacts(run_id, "results")
+        listed = client.list_artifacts(run_id, RESULTS_DIR)
     except (MlflowException, OSError) as exc:
         raise ReportError(f"run {run_id}: cannot list its artifacts 'results/' ({exc})") from exc
     csvs = sorted(a.path for a in listed if not a.is_dir and a.path.endswith(".csv"))
@@ -319,8 +317,6 @@ def download_results_csv(tracking_uri: str, run_id: str, dst_dir) -> "Path":
         raise ReportError(f"run {run_id}: cannot download artifact {csvs[0]!r} ({exc})") from exc
 
 
-MATCHES_ARTIFACT = "eval/matches.npz"
-"""The per-image matching results a run logs beside its evaluation (paired comparisons)."""
 
 
 def download_matches(tracking_uri: str, runs: list[RunRecord], dst_dir) -> dict:
@@ -340,7 +336,7 @@ def download_matches(tracking_uri: str, runs: list[RunRecord], dst_dir) -> dict:
     out = {}
     for r in runs:
         try:
-            names = {a.path for a in client.list_artifacts(r.run_id, "eval")}
+            names = {a.path for a in client.list_artifacts(r.run_id, EVAL_DIR)}
             if MATCHES_ARTIFACT not in names:
                 continue
             dst = Path(dst_dir) / r.run_id

@@ -12,6 +12,7 @@ segmenter's list (``det_index``, ascending). Segmenters are visited in sorted na
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -204,6 +205,43 @@ def _top(dets: list[tuple[int, Detection]], m: int, min_score: float | None) -> 
     return sorted(dets, key=lambda p: (-float(p[1].score), p[0]))[: max(m, 0)]
 
 
+def _wanted(targets: list[Target], cfg: IngestionConfig, task: str) -> dict[tuple[int, int], dict[int, int]]:
+    """Which (image, object) pairs are asked for, with N: ``{(scene_id, im_id): {obj_id: N}}`` (detection: no objects)."""
+    wanted: dict[tuple[int, int], dict[int, int]] = {}
+    for tg in targets:
+        key = (int(tg.scene_id), int(tg.im_id))
+        objs = wanted.setdefault(key, {})
+        if task == "localization":
+            if tg.obj_id is None:
+                raise DataError(
+                    f"targets [obj_id]: localization target for scene {tg.scene_id} image {tg.im_id} has no obj_id; "
+                    "use test_targets_bop19.json or task='detection'"
+                )
+            masks_per_segmenter(tg.inst_count, cfg, task)  # validates inst_count
+            objs[int(tg.obj_id)] = max(objs.get(int(tg.obj_id), 0), int(tg.inst_count))
+    return wanted
+
+
+def _index_detections(detections_by_segmenter: dict[str, list[Detection]], wanted: dict) -> tuple[dict, dict]:
+    """``(by_seg, seg_times)``: per segmenter, its detections of the wanted images by (scene, image, object),
+    keeping list positions, and its segmentation seconds per image (the largest ``time`` reported)."""
+    by_seg: dict[str, dict[tuple[int, int, int], list[tuple[int, Detection]]]] = {}
+    seg_times: dict[str, dict[tuple[int, int], float]] = {}
+    for seg in sorted(detections_by_segmenter):
+        table: dict[tuple[int, int, int], list[tuple[int, Detection]]] = {}
+        times: dict[tuple[int, int], float] = {}
+        for i, det in enumerate(detections_by_segmenter[seg]):
+            key = (int(det.scene_id), int(det.image_id))
+            if key not in wanted:
+                continue
+            table.setdefault((key[0], key[1], int(det.category_id)), []).append((i, det))
+            if det.time is not None and det.time >= 0:
+                times[key] = max(times.get(key, 0.0), float(det.time))
+        by_seg[seg] = table
+        seg_times[seg] = times
+    return by_seg, seg_times
+
+
 def candidate_masks(
     detections_by_segmenter: dict[str, list[Detection]],
     targets: list[Target],
@@ -228,36 +266,8 @@ def candidate_masks(
     if task == "localization" and cfg.m_rule not in M_RULES:
         raise ConfigError(f"ingestion.m_rule: unknown rule {cfg.m_rule!r}; expected one of {M_RULES}")
 
-    # Which (image, object) pairs are asked for, with N.
-    wanted: dict[tuple[int, int], dict[int, int]] = {}
-    for tg in targets:
-        key = (int(tg.scene_id), int(tg.im_id))
-        objs = wanted.setdefault(key, {})
-        if task == "localization":
-            if tg.obj_id is None:
-                raise DataError(
-                    f"targets [obj_id]: localization target for scene {tg.scene_id} image {tg.im_id} has no obj_id; "
-                    "use test_targets_bop19.json or task='detection'"
-                )
-            masks_per_segmenter(tg.inst_count, cfg, task)  # validates inst_count
-            objs[int(tg.obj_id)] = max(objs.get(int(tg.obj_id), 0), int(tg.inst_count))
-
-    # Index detections by (image, object) per segmenter, keeping list positions.
-    by_seg: dict[str, dict[tuple[int, int, int], list[tuple[int, Detection]]]] = {}
-    seg_times: dict[str, dict[tuple[int, int], float]] = {}
-    for seg in sorted(detections_by_segmenter):
-        table: dict[tuple[int, int, int], list[tuple[int, Detection]]] = {}
-        times: dict[tuple[int, int], float] = {}
-        for i, det in enumerate(detections_by_segmenter[seg]):
-            key = (int(det.scene_id), int(det.image_id))
-            if key not in wanted:
-                continue
-            table.setdefault((key[0], key[1], int(det.category_id)), []).append((i, det))
-            if det.time is not None and det.time >= 0:
-                times[key] = max(times.get(key, 0.0), float(det.time))
-        by_seg[seg] = table
-        seg_times[seg] = times
-
+    wanted = _wanted(targets, cfg, task)
+    by_seg, seg_times = _index_detections(detections_by_segmenter, wanted)
     out: dict[tuple[int, int], ImageCandidates] = {}
     for key in sorted(wanted):
         if task == "localization":
@@ -314,6 +324,44 @@ def candidates_from_arrays(d: dict[str, np.ndarray]) -> dict[tuple[int, int], Im
         sub = {k[len(prefix) :]: v for k, v in d.items() if k.startswith(prefix)}
         out[(int(s), int(im))] = ImageCandidates.from_arrays(sub)
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class SegmenterCandidates:
+    """The ingestion result of one segmenter: ``by_image`` = ``{(scene_id, im_id): ImageCandidates}``."""
+
+    by_image: dict
+
+    def to_arrays(self) -> dict[str, np.ndarray]:
+        return candidates_to_arrays(self.by_image)
+
+    @classmethod
+    def from_arrays(cls, d: dict[str, np.ndarray]) -> "SegmenterCandidates":
+        return cls(candidates_from_arrays(d))
+
+    def node_meta(self) -> dict:
+        return {"n_images": max(len(self.by_image), 1),
+                "n_candidates": sum(len(c.candidates) for c in self.by_image.values())}
+
+
+def union_candidates(per_segmenter: list[ImageCandidates], task: str) -> ImageCandidates:
+    """The candidates of one image of an ensemble: the union of its segmenters' ImageCandidates, with no
+    merging, ordered as :func:`candidate_masks` orders the candidates of several segmenters (by object,
+    then segmenter, each segmenter's in score order); localization keeps the first's objects and counts,
+    detection the union of the objects; the segmentation time is the sum of the known ones."""
+    first = per_segmenter[0]
+    cands = [c for ic in per_segmenter for c in ic.candidates]
+    segs = sorted({c.segmenter for c in cands})
+    cands.sort(key=lambda c: (c.obj_id, segs.index(c.segmenter)))  # stable: keeps score order
+    if task == "localization":
+        obj_ids, inst = first.obj_ids, first.inst_counts
+    else:
+        obj_ids = np.array(sorted({int(o) for ic in per_segmenter for o in ic.obj_ids}), np.int64)
+        inst = -np.ones(len(obj_ids), np.int64)
+    by_seg = tuple(sorted(p for ic in per_segmenter for p in ic.seg_time_by_segmenter))
+    known = [v for _, v in by_seg if v >= 0]
+    return dataclasses.replace(first, candidates=tuple(cands), obj_ids=obj_ids, inst_counts=inst,
+                               seg_time=float(sum(known)) if known else -1.0, seg_time_by_segmenter=by_seg)
 
 
 def candidate_digest(c: Candidate) -> str:

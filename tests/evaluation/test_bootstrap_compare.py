@@ -118,28 +118,27 @@ class TestRunEvaluationStep:
     """What `bopbench run` adds to each evaluation: intervals, matches.npz, the time spread."""
 
     def test_intervals_and_matches_file(self, tiny_ds, tmp_path):
+        from bopbench.core.run_record import EVALUATION_FILE, MATCHES_FILE
+        from bopbench.evaluation.bootstrap import BootstrapSettings
         from bopbench.evaluation.image_matches import load_matches
-        from bopbench.pipelines.run import MATCHES_FILE, _with_intervals
+        from bopbench.evaluation.scoring import score_estimates, score_metrics
 
-        class Opts:
-            bootstrap, bootstrap_seed, ci_level = 200, 3, 0.9
-
-        res, m = evaluate(tiny_ds, perturbed_estimates(tiny_ds, seed=1), metrics=METRICS, progress=False,
-                          return_matches=True)
-        out = _with_intervals(dict(res), m, Opts, tmp_path)
+        est = perturbed_estimates(tiny_ds, seed=1)
+        res = evaluate(tiny_ds, est, metrics=METRICS, progress=False)
+        ev = score_estimates(tiny_ds, est, metrics=METRICS, bootstrap=BootstrapSettings(200, 3, 0.9))
+        out = ev.write(tmp_path)
+        assert out == json.loads((tmp_path / EVALUATION_FILE).read_text()) and out["AR"] == res["AR"]
         assert out["AR_ci_low"] < res["AR"] < out["AR_ci_high"] and out["AR_MSSD_ci_low"] <= out["AR_MSSD_ci_high"]
         assert out["ci"]["n_boot"] == 200 and out["ci"]["seed"] == 3 and out["ci"]["level"] == 0.9
-        assert set(out["ci"]["per_object"]) == set(res["per_object"])
-        assert load_matches(tmp_path / MATCHES_FILE).n_images == m.n_images
-        from bopbench.core.digest import json_safe
-        from bopbench.pipelines.run import score_metrics
-
-        logged = score_metrics(json_safe(out))  # what the child run logs to MLflow
+        assert out["ci"]["seconds"] > 0
+        assert set(out["ci"]["per_object"]) == {str(o) for o in res["per_object"]}
+        assert load_matches(tmp_path / MATCHES_FILE).n_images == ev.matches.n_images
+        logged = score_metrics(out)  # what the child run logs to MLflow
+        assert logged == ev.metrics()
         assert (logged["AR_ci_low"], logged["AR_ci_high"]) == (out["AR_ci_low"], out["AR_ci_high"])
         for o, (lo, hi) in out["ci"]["per_object"].items():
             assert (logged[f"recall_obj_{o}_ci_low"], logged[f"recall_obj_{o}_ci_high"]) == (lo, hi)
-        Opts.bootstrap = 0
-        assert "AR_ci_low" not in _with_intervals(dict(res), m, Opts, tmp_path)
+        assert "AR_ci_low" not in score_estimates(tiny_ds, est, metrics=METRICS).scores
 
     def test_time_spread(self):
         from bopbench.pipelines.run import time_spread

@@ -8,7 +8,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from toy_stages import ToyStages, make_mini_dataset  # noqa: E402
+from toy_stages import TOY_REGISTRY, make_mini_dataset  # noqa: E402
 
 from bopbench.pipelines.config import build_config  # noqa: E402
 from bopbench.pipelines.run import RunOptions  # noqa: E402
@@ -24,7 +24,7 @@ def toy_opts(mini_root, tmp_path):
     """RunOptions on the mini dataset with the stand-in stages, a fresh cache, no eval/tracking."""
     def make(**kw):
         base = dict(dataset="mini", bop_root=mini_root, ensembles=[("sa",)], cfg=build_config(),
-                    out_dir=tmp_path / "out", cache_dir=tmp_path / "cache", stages=ToyStages(),
+                    out_dir=tmp_path / "out", cache_dir=tmp_path / "cache", registry=TOY_REGISTRY,
                     evaluate=False, track=False, progress=False)
         base.update(kw)
         return RunOptions(**base)

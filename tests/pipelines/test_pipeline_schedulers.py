@@ -28,11 +28,11 @@ RUNNER = """
 import sys
 sys.path.insert(0, {tests!r})
 from pathlib import Path
-from toy_stages import ToyStages
+from toy_stages import TOY_REGISTRY
 from bopbench.pipelines.config import build_config
 from bopbench.pipelines.run import RunOptions, run_benchmark
 run_benchmark(RunOptions(dataset="mini", bop_root=Path({root!r}), ensembles=[("sa",)], cfg=build_config(),
-              out_dir=Path({out!r}), cache_dir=Path({cache!r}), stages=ToyStages(), evaluate=False,
+              out_dir=Path({out!r}), cache_dir=Path({cache!r}), registry=TOY_REGISTRY, evaluate=False,
               track=False, progress=False, threads=1))
 """
 

@@ -176,13 +176,13 @@ def test_a_failed_metadata_write_leaves_no_value_behind(tmp_path):
 RUN_FSIZE = textwrap.dedent("""
     import json, resource, sys
     sys.path.insert(0, sys.argv[3])
-    from toy_stages import ToyStages
+    from toy_stages import TOY_REGISTRY
     from bopbench.core.errors import BopbenchError
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.run import RunOptions, run_benchmark
     resource.setrlimit(resource.RLIMIT_FSIZE, (int(sys.argv[4]), resource.getrlimit(resource.RLIMIT_FSIZE)[1]))
     opts = RunOptions(dataset="mini", bop_root=sys.argv[1], ensembles=[("sa",)], cfg=build_config(),
-                      out_dir=sys.argv[2] + "/out", cache_dir=sys.argv[2] + "/cache", stages=ToyStages(),
+                      out_dir=sys.argv[2] + "/out", cache_dir=sys.argv[2] + "/cache", registry=TOY_REGISTRY,
                       evaluate=False, track=False, progress=False, threads=1)
     try:
         run_benchmark(opts)

@@ -29,7 +29,7 @@ SCRIPT = textwrap.dedent("""
     import os, sys
     sys.path.insert(0, {here!r})
     from pathlib import Path
-    from toy_stages import ToyStages
+    from toy_stages import TOY_REGISTRY
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.interrupts import exit_process, run_stoppable
     from bopbench.pipelines.run import RunOptions, run_benchmark
@@ -38,7 +38,7 @@ SCRIPT = textwrap.dedent("""
     def work():
         root, d, workers = Path(sys.argv[1]), Path(sys.argv[2]), int(sys.argv[3])
         opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",), ("sa", "sb")], cfg=build_config(),
-                          out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), evaluate=True,
+                          out_dir=d / "out", cache_dir=d / "cache", registry=TOY_REGISTRY, evaluate=True,
                           track=True, threads=1, workers=workers or None,
                           tracking_uri=f"sqlite:///{{d / 'mlflow.db'}}", progress=False, bootstrap=0)
         print("started", flush=True)  # the handlers are in place

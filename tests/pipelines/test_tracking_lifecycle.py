@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from mlflow.tracking import MlflowClient
-from toy_stages import ToyStages
+from toy_stages import TOY_REGISTRY, toy_target
 
 from bopbench.pipelines import run as run_mod
 from bopbench.pipelines.run import run_benchmark
@@ -33,25 +33,25 @@ def _runs(uri: str, experiment: str = "bopbench") -> dict[str, list]:
     return out
 
 
-class GatedStages(ToyStages):
-    """Toy stages whose target features wait until the test opens the gate."""
+class GatedStages:
+    """Toy stages whose target features wait until the test opens the gate (``registry``)."""
 
     def __init__(self):
-        super().__init__()
         self.gate = threading.Event()
         self.waiting = threading.Event()
+        self.registry = TOY_REGISTRY.replacing("target_features", fn=self.target_features)
 
-    def target_features(self, *a, **kw):
+    def target_features(self, **kw):
         self.waiting.set()
         if not self.gate.wait(60):
             raise TimeoutError("the test never opened the gate")
-        return super().target_features(*a, **kw)
+        return toy_target(**kw)
 
 
 def test_run_read_back_while_in_progress_shows_running(toy_opts, tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     stages = GatedStages()
-    opts = toy_opts(ensembles=[("sa",), ("sa", "sb")], stages=stages, track=True, tracking_uri=uri, threads=1)
+    opts = toy_opts(ensembles=[("sa",), ("sa", "sb")], registry=stages.registry, track=True, tracking_uri=uri, threads=1)
     box: dict = {}
     worker = threading.Thread(target=lambda: box.setdefault("run", run_benchmark(opts)))
     t_start = time.time()
@@ -171,12 +171,12 @@ CHILD_SCRIPT = textwrap.dedent("""
     import sys
     sys.path.insert(0, {here!r})
     from pathlib import Path
-    from toy_stages import ToyStages
+    from toy_stages import TOY_REGISTRY
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.run import RunOptions, run_benchmark
     root, d, i = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
     opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",)], cfg=build_config(),
-                      out_dir=d / f"out{{i}}", cache_dir=d / f"cache{{i}}", stages=ToyStages(), evaluate=False,
+                      out_dir=d / f"out{{i}}", cache_dir=d / f"cache{{i}}", registry=TOY_REGISTRY, evaluate=False,
                       track=True, tracking_uri=f"sqlite:///{{d / 'mlflow.db'}}", progress=False)
     run = run_benchmark(opts)
     print(run.parent_run_id, run.tracking_error)

@@ -20,70 +20,85 @@ from bopbench.core.rle import mask_to_rle, rle_to_mask
 from bopbench.datasets import writer
 from bopbench.datasets.detections import write_detections
 from bopbench.datasets.types import CameraParams, Detection, GTInstance, ObjectInfo, Target
-from bopbench.pipelines.nodes import StageSet
+from bopbench.stages.pose_estimation import REGISTRY, FinalPoses, by_object
 
 H, W = 48, 64
 K = np.array([[60.0, 0, 32], [0, 60.0, 24], [0, 0, 1]])
 
 
-class Arr:
-    """A stand-in stage result: a dict of arrays with the to_arrays contract."""
+class ToyRecord:
+    """A stand-in stage result: named arrays (read as attributes) with the to_arrays / from_arrays contract."""
 
     def __init__(self, d):
         self.d = {k: np.asarray(v) for k, v in d.items()}
 
+    def __getattr__(self, name):
+        d = self.__dict__.get("d", {})
+        if name in d:
+            return d[name]
+        raise AttributeError(name)
+
     def to_arrays(self):
         return dict(self.d)
 
+    @classmethod
+    def from_arrays(cls, d):
+        return cls(d)
 
-class ToyStages(StageSet):
-    """Stand-ins for the FreeZeV2 stages; ``TOY_SLEEP`` (s) slows each online node down."""
 
-    def _sleep(self):
-        s = float(os.environ.get("TOY_SLEEP", "0"))
-        if s:
-            time.sleep(s)
+def _sleep():
+    """``TOY_SLEEP`` (s) slows each online node down."""
+    s = float(os.environ.get("TOY_SLEEP", "0"))
+    if s:
+        time.sleep(s)
 
-    def query_features(self, mesh, obj, cfg):
-        v = np.asarray(mesh.vertices, float)
-        return Arr({"centroid": v.mean(0), "n": np.array(cfg.query.n_points)})
 
-    def query_from_arrays(self, d):
-        return Arr(d)
+def toy_query(mesh, cfg):
+    return ToyRecord({"centroid": np.asarray(mesh.vertices, float).mean(0), "n": np.array(cfg.query.n_points)})
 
-    def target_features(self, rgb, depth_mm, K_, candidate, query, cfg):
-        self._sleep()
-        mask = rle_to_mask(candidate.mask_rle)
-        pts, _ = depth_to_points(depth_mm, K_, mask=mask & (depth_mm > 0))
-        if len(pts) == 0:
-            raise DataError(f"candidate of obj {candidate.obj_id}: no valid depth inside the mask")
-        return Arr({"mean": pts.mean(0), "score": np.array(candidate.score), "grid": np.array(cfg.target.grid_size)})
 
-    def target_from_arrays(self, d):
-        return Arr(d)
+def toy_target(depth_mm, K, candidate, cfg):
+    _sleep()
+    mask = rle_to_mask(candidate.mask_rle)
+    pts, _ = depth_to_points(depth_mm, K, mask=mask & (depth_mm > 0))
+    if len(pts) == 0:
+        raise DataError(f"candidate of obj {candidate.obj_id}: no valid depth inside the mask")
+    return ToyRecord({"mean": pts.mean(0), "score": np.array(candidate.score), "grid": np.array(cfg.target.grid_size)})
 
-    def coarse_pose(self, target, query, cfg, seed, obj=None):
-        self._sleep()
-        t = target.d["mean"] - query.d["centroid"] + 1.0 / cfg.matching.k
-        return Arr({"t": t, "score": target.d["score"] / cfg.matching.k})
 
-    def coarse_from_arrays(self, d):
-        return Arr(d)
+def toy_coarse(target_features, query, cfg):
+    _sleep()
+    t = target_features.mean - query.centroid + 1.0 / cfg.matching.k
+    return ToyRecord({"t": t, "score": target_features.score / cfg.matching.k})
 
-    def refined_pose(self, coarse, target, query, cfg, candidate=None, **kw):
-        self._sleep()
-        return Arr({"R": np.eye(3), "t": coarse.d["t"], "score": coarse.d["score"] * cfg.refinement.alpha})
 
-    def refined_from_arrays(self, d):
-        return Arr(d)
+def toy_refined(matching, cfg):
+    _sleep()
+    return ToyRecord({"R": np.eye(3), "t": matching.t, "s_final": matching.score * cfg.refinement.alpha})
 
-    def final_poses(self, refined, inst_count, cfg, task):
-        self._sleep()
-        out = sorted(refined, key=lambda r: -float(r.d["score"]))
-        return out[: inst_count or len(out)]
 
-    def pose_of(self, r):
-        return r.d["R"], r.d["t"], float(r.d["score"])
+def toy_nms(candidates, refinement, cfg):
+    """The best ``inst_count`` poses per object (the pipeline's grouping by object, a toy rule)."""
+    _sleep()
+    kept = []
+    for obj_id, poses in sorted(by_object(candidates, refinement).items()):
+        n = candidates.inst_count(obj_id)
+        kept += [(obj_id, p) for p in sorted(poses, key=lambda r: -float(r.s_final))[: n or len(poses)]]
+    return FinalPoses.of(kept)
+
+
+def _toy_registry():
+    reg = REGISTRY
+    for name, fn, needs in (("query_caching", toy_query, ("mesh", "cfg")),
+                            ("target_features", toy_target, ("depth_mm", "K", "candidate", "cfg")),
+                            ("matching", toy_coarse, ("target_features", "query", "cfg")),
+                            ("refinement", toy_refined, ("matching", "cfg"))):
+        reg = reg.replacing(name, fn=fn, needs=needs, result=ToyRecord)
+    return reg.replacing("nms", fn=toy_nms)
+
+
+TOY_REGISTRY = _toy_registry()
+"""The FreeZeV2 declarations with stand-in functions (same names, keys, inputs and units)."""
 
 
 def _box(size: float) -> Mesh:

@@ -6,7 +6,6 @@ import numpy as np
 import pytest
 
 from bopbench.core.errors import BackendError, DataError
-from bopbench.pipelines.nodes import StageSet
 from bopbench.stages.config import MethodConfig
 from bopbench.stages.pose_estimation import (candidate_seed, image_final_poses, invalid_pose, is_candidate_error,
                                              nms_rule)
@@ -26,7 +25,23 @@ def _pose(obj_id, s_final, t, diameter=100.0):
 def test_candidate_errors_are_data_and_value_errors_but_not_backend_errors():
     assert is_candidate_error(DataError("empty mask")) and is_candidate_error(ValueError("no depth"))
     assert not is_candidate_error(BackendError("no weights")) and not is_candidate_error(RuntimeError("bug"))
-    assert StageSet().is_candidate_error(ValueError("x")) and not StageSet().is_candidate_error(KeyError("x"))
+
+
+
+def test_a_stage_declared_to_skip_skips_candidate_errors_only():
+    from bopbench.core.stage_names import StageName
+    from bopbench.stages.stage_registry import Skipped, StageSpec, call_stage
+
+    def fn(x):
+        raise x
+
+    spec = StageSpec(StageName("s", "candidate", None, "#000000", online=True), fn, ("x",), object, lambda c: {}, (),
+                     skips=True)
+    assert call_stage(spec, {"x": ValueError("no depth")}.get, None) == Skipped("ValueError: no depth")
+    with pytest.raises(KeyError):
+        call_stage(spec, {"x": KeyError("bug")}.get, None)
+    with pytest.raises(ValueError, match="no depth"):  # a stage not declared to skip fails its image
+        call_stage(replace(spec, skips=False), {"x": ValueError("no depth")}.get, None)
 
 
 def test_candidate_seed_follows_the_candidate_content_and_the_run_seed():

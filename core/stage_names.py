@@ -63,11 +63,6 @@ def per_image_stages(stages: tuple[StageName, ...] = STAGE_NAMES) -> tuple[Stage
     return tuple(s for s in stages if s.timing == "per_image")
 
 
-def online_stages(stages: tuple[StageName, ...] = STAGE_NAMES) -> tuple[StageName, ...]:
-    """The stages that run per target image, in order."""
-    return tuple(s for s in stages if s.online)
-
-
 def stage_name(name: str, stages: tuple[StageName, ...] = STAGE_NAMES) -> StageName:
     """The declaration of ``name`` (KeyError naming the known stages otherwise)."""
     for s in stages:

@@ -108,18 +108,6 @@ class DatasetLayout:
         except KeyError:
             raise DataError(f"task {task!r}: unknown; expected one of {', '.join(TARGETS_FILES)}") from None
 
-    @staticmethod
-    def image_file_name(im_id: int, ext: str) -> str:
-        return f"{int(im_id):06d}{ext}"
-
-    @staticmethod
-    def model_file_name(obj_id: int) -> str:
-        return f"obj_{int(obj_id):06d}.ply"
-
-    @staticmethod
-    def mask_file_name(im_id: int, inst: int) -> str:
-        return f"{int(im_id):06d}_{int(inst):06d}.png"
-
     def detection_prefix(self, segmenter: str) -> str:
         """``<segmenter>_<dataset>-<split type>``: the start of a default-detections file name."""
         return f"{segmenter}_{self.name}-{self.split_type}"

@@ -389,6 +389,65 @@ def _invalid(reason: str, n_t: int, n_q: int, cfg: MatchingConfig, diameter: flo
     )
 
 
+def _matching_arrays(target: TargetFeatures, query: QueryFeatures) -> tuple:
+    """``(p_t, f_t, p_q, f_q, diameter)`` of a candidate's target and its object's query, checked."""
+    p_t, f_t = target_arrays(target)
+    p_q, f_q, diameter = query_arrays(query)
+    if len(p_t) and len(p_q) and f_t.shape[1] != f_q.shape[1]:
+        raise DataError(f"target/query features: dimensions differ ({f_t.shape[1]} vs {f_q.shape[1]}); "
+                        "both must come from the same backends and PCA basis")
+    if not diameter > 0:
+        raise DataError(f"query [diameter]: must be > 0 mm, got {diameter}")
+    return p_t, f_t, p_q, f_q, diameter
+
+
+def _correspondence_set(f_t: np.ndarray, f_q: np.ndarray, cfg: MatchingConfig, n_t: int, dev) -> tuple:
+    """``(k, corr_t, corr_q, corr_c, corr_np)``: every target point's ``k`` best query points by cosine
+    similarity (the halves weighted by ``cfg.visual_weight``), as tensors on ``dev`` and as numpy
+    (int64 target / query indices, float32 cosines)."""
+    w = float(cfg.visual_weight)
+    if not 0.0 <= w <= 1.0:
+        raise ConfigError(f"matching.visual_weight: must lie in [0, 1], got {w}")
+    if w != 0.5:  # 0.5: the fused descriptor as it is (both halves equal, the paper)
+        f_t, f_q = weighted_halves(f_t, w), weighted_halves(f_q, w)
+    ft = torch.from_numpy(np.ascontiguousarray(f_t)).to(dev)
+    fq = torch.from_numpy(np.ascontiguousarray(f_q)).to(dev)
+    idx, cos = correspondences(ft, fq, cfg.k)
+    k = idx.shape[1]
+    corr_t = torch.arange(n_t, device=dev).repeat_interleave(k)
+    corr_q = idx.reshape(-1)
+    corr_c = cos.reshape(-1).contiguous()
+    corr_np = (corr_t.cpu().numpy().astype(np.int64), corr_q.cpu().numpy().astype(np.int64),
+               corr_c.cpu().numpy().astype(np.float32))
+    return k, corr_t, corr_q, corr_c, corr_np
+
+
+def _best_triplet(kept: list, cand_t, cand_q, design, corr_c, n_t: int, k: int, tau: float, cfg: MatchingConfig,
+                  n_hyp: int, dev) -> tuple:
+    """``(best triplet or None, pool, scoring seconds)`` over the surviving triplets ``kept`` (per batch).
+
+    Kabsch and scoring once over all survivors (the sampling does not depend on the scores): the
+    same per-hypothesis results as batch by batch, without the per-batch overheads. ``pool``: (scores, R,
+    t, triplets) of the best POOL_PER_BATCH of each batch (centred frames), for ``n_hyp > 1``."""
+    pool: list[tuple] = []
+    if not kept:
+        return None, pool, 0.0
+    sizes = [len(c) for c in kept]
+    ci_all = torch.cat(kept)
+    R, t = kabsch_batched(cand_q[ci_all], cand_t[ci_all])  # (V, 3, 3) query -> target triangles
+    ts = time.perf_counter()
+    scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score, cfg.s_feat_form)
+    t_score = time.perf_counter() - ts
+    j = int(torch.argmax(scores))  # the first maximum = the first sampled among ties
+    best_tri = ci_all[j].cpu().numpy().copy()
+    if n_hyp > 1:  # the best POOL_PER_BATCH of each batch, for the distinct-hypotheses selection
+        for sl, sc in zip(torch.split(torch.arange(len(ci_all), device=dev), sizes), torch.split(scores, sizes)):
+            top = sl[torch.topk(sc, min(len(sc), POOL_PER_BATCH)).indices]
+            pool.append((scores[top].cpu().numpy().astype(np.float64), R[top].double().cpu().numpy(),
+                         t[top].double().cpu().numpy(), ci_all[top].cpu().numpy()))
+    return best_tri, pool, t_score
+
+
 def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfig, seed: int,
                 symmetries: np.ndarray | None = None, device: str = "cpu") -> CoarsePose:
     """The coarse pose of one candidate: top-k matching, then batched triplet RANSAC.
@@ -408,33 +467,14 @@ def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfi
     t0 = time.perf_counter()
     dev = torch_device(device)
     _check_config(cfg)
-    p_t, f_t = target_arrays(target)
-    p_q, f_q, diameter = query_arrays(query)
-    if len(p_t) and len(p_q) and f_t.shape[1] != f_q.shape[1]:
-        raise DataError(f"target/query features: dimensions differ ({f_t.shape[1]} vs {f_q.shape[1]}); "
-                        "both must come from the same backends and PCA basis")
+    p_t, f_t, p_q, f_q, diameter = _matching_arrays(target, query)
     n_t, n_q = len(p_t), len(p_q)
-    if not diameter > 0:
-        raise DataError(f"query [diameter]: must be > 0 mm, got {diameter}")
     if n_t < 3 or n_q < 3:
         return _invalid(f"too few points: {n_t} target, {n_q} query (need >= 3 each)",
                         n_t, n_q, cfg, diameter, seed, t0, p_t)
 
     with torch.inference_mode(), torch_threads(1):
-        w = float(cfg.visual_weight)
-        if not 0.0 <= w <= 1.0:
-            raise ConfigError(f"matching.visual_weight: must lie in [0, 1], got {w}")
-        if w != 0.5:  # 0.5: the fused descriptor as it is (both halves equal, the paper)
-            f_t, f_q = weighted_halves(f_t, w), weighted_halves(f_q, w)
-        ft = torch.from_numpy(np.ascontiguousarray(f_t)).to(dev)
-        fq = torch.from_numpy(np.ascontiguousarray(f_q)).to(dev)
-        idx, cos = correspondences(ft, fq, cfg.k)
-        k = idx.shape[1]
-        corr_t = torch.arange(n_t, device=dev).repeat_interleave(k)
-        corr_q = idx.reshape(-1)
-        corr_c = cos.reshape(-1).contiguous()
-        corr_np = (corr_t.cpu().numpy().astype(np.int64), corr_q.cpu().numpy().astype(np.int64),
-                   corr_c.cpu().numpy().astype(np.float32))
+        k, corr_t, corr_q, corr_c, corr_np = _correspondence_set(f_t, f_q, cfg, n_t, dev)
 
         c_t = p_t.mean(0)
         c_q = p_q.mean(0)
@@ -446,27 +486,9 @@ def coarse_pose(target: TargetFeatures, query: QueryFeatures, cfg: MatchingConfi
         gen = torch.Generator(device=dev).manual_seed(int(seed))
         tau = float(cfg.tau_inlier_rel * diameter)
 
-        best_score, best_R, best_t, best_tri = -1.0, None, None, None
         n_hyp = max(1, int(cfg.n_hypotheses))
-        pool: list[tuple] = []  # (scores, R, t, triplets) per batch (centred frames), for n_hypotheses > 1
-        t_score = 0.0
         kept, n_valid, n_drawn = _sample_triplets(n_t, k, cand_t, cand_q, diameter, cfg, gen, dev)
-        # Kabsch and scoring once over all survivors (the sampling does not depend on the scores): the
-        # same per-hypothesis results as batch by batch, without the per-batch overheads.
-        if kept:
-            sizes = [len(c) for c in kept]
-            ci_all = torch.cat(kept)
-            R, t = kabsch_batched(cand_q[ci_all], cand_t[ci_all])  # (V, 3, 3) query -> target triangles
-            ts = time.perf_counter()
-            scores = score_hypotheses(R, t, design, corr_c, n_t, k, tau, cfg.score, cfg.s_feat_form)
-            t_score = time.perf_counter() - ts
-            j = int(torch.argmax(scores))  # the first maximum = the first sampled among ties
-            best_score, best_tri = float(scores[j]), ci_all[j].cpu().numpy().copy()
-            if n_hyp > 1:  # the best POOL_PER_BATCH of each batch, for the distinct-hypotheses selection
-                for sl, sc in zip(torch.split(torch.arange(len(ci_all), device=dev), sizes), torch.split(scores, sizes)):
-                    top = sl[torch.topk(sc, min(len(sc), POOL_PER_BATCH)).indices]
-                    pool.append((scores[top].cpu().numpy().astype(np.float64), R[top].double().cpu().numpy(),
-                                 t[top].double().cpu().numpy(), ci_all[top].cpu().numpy()))
+        best_tri, pool, t_score = _best_triplet(kept, cand_t, cand_q, design, corr_c, n_t, k, tau, cfg, n_hyp, dev)
 
     if best_tri is None:
         return _invalid(f"no valid triplet among {n_drawn} sampled (edge ratio >= {cfg.edge_ratio_min}, "

@@ -33,6 +33,7 @@
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import threading
 import time
@@ -210,69 +211,126 @@ def _check_inputs(cfg: QueryConfig, obj, renderer) -> None:
         raise ConfigError("query.geo_scales / query.geo_dim: need at least one scale and geo_dim > 0")
 
 
-def _render_views(renderer, key, pts_raw, nrm_raw, centre, K, dist, tol, voxel, from_views, cfg: QueryConfig):
+@dataclasses.dataclass(frozen=True)
+class ViewRig:
+    """How the views of one object are rendered and read back (mm, the renderer's camera).
+
+    Attributes:
+        key: the mesh's key in the renderer; centre: (3,) the model's bounding-box centre (mm);
+        K: (3, 3) intrinsics of the ``image_size`` square; dist: camera distance (mm); tol: depth tolerance of
+        a visible sample (mm); voxel: voxel size of the views' surfaces (mm); from_views: whether per-view
+        surfaces are kept for the geometric descriptors.
+    """
+
+    key: str
+    centre: np.ndarray
+    K: np.ndarray
+    dist: float
+    tol: float
+    voxel: float
+    from_views: bool
+
+
+@dataclasses.dataclass
+class QueryView:
+    """One rendered view and the surface samples it sees.
+
+    Attributes:
+        idx: (m,) indices of the samples it sees; w: (m,) their weights; xy: (m, 2) their crop coordinates;
+        crop: the normalised crop (dropped, None, once encoded); support: (s, 3) the view's voxelised visible
+        surface and pc: (m, 3) the samples in its camera frame (per-view geometric descriptors only).
+    """
+
+    idx: np.ndarray
+    w: np.ndarray
+    xy: np.ndarray
+    crop: np.ndarray | None
+    support: np.ndarray | None = None
+    pc: np.ndarray | None = None
+
+
+def _view_rig(mesh: Mesh, d: float, cfg: QueryConfig) -> ViewRig:
+    """The rig of one object's views (``d``: its diameter, mm)."""
+    S = int(cfg.image_size)
+    verts = np.asarray(mesh.vertices, dtype=np.float64)
+    centre = (verts.min(0) + verts.max(0)) / 2.0
+    f = float(S)
+    K = np.array([[f, 0.0, (S - 1) / 2.0], [0.0, f, (S - 1) / 2.0], [0.0, 0.0, 1.0]])
+    return ViewRig(_mesh_key(mesh), centre, K, f * d / (cfg.object_fill * S), cfg.visibility_tol_rel * d,
+                   cfg.geo_voxel_rel * d, cfg.geo_source == "views")
+
+
+def _view_of(out, R, t, pts_raw, nrm_raw, rig: ViewRig, cfg: QueryConfig) -> QueryView | None:
+    """The samples one rendered view sees (None: none), their weights, crop and crop coordinates."""
+    S = int(cfg.image_size)
+    depth = out.depth
+    obj_mask = depth > 0
+    pc = pts_raw @ R.T + t
+    uv = project(pc, rig.K)
+    iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
+    inb = (iu >= 0) & (iu < S) & (iv >= 0) & (iv < S) & (pc[:, 2] > 0)
+    zr = np.zeros(len(pts_raw), np.float32)
+    zr[inb] = depth[iv[inb], iu[inb]]
+    vis = inb & (zr > 0) & (np.abs(pc[:, 2] - zr) < rig.tol)
+    idx = np.nonzero(vis)[0]
+    if len(idx) == 0:
+        return None
+    if cfg.view_weight == "cosine":
+        ray = pc[idx] / np.linalg.norm(pc[idx], axis=1, keepdims=True)
+        w = np.abs(np.einsum("ij,ij->i", nrm_raw[idx] @ R.T, ray))
+    else:
+        w = np.ones(len(idx))
+    box = square_box(obj_mask)
+    return QueryView(idx=idx, w=w, xy=image_to_crop(uv[idx], box, cfg.crop_size),
+                     crop=crop_square(normalized_pixels(out.color, obj_mask, cfg.photometric), box, cfg.crop_size),
+                     pc=pc[idx])
+
+
+def _render_views(renderer, rig: ViewRig, pts_raw, nrm_raw, cfg: QueryConfig):
     """``(views, n_views, render seconds, geometric seconds)``: every viewpoint rendered, with the
-    samples it sees (``idx``), their weights, crop and crop coordinates and, for per-view geometric
-    descriptors, the view's voxelised visible surface (``support``) and the samples in its frame (``pc``).
+    samples it sees (:class:`QueryView`) and, for per-view geometric descriptors, the view's voxelised
+    visible surface (``support``) and the samples in its frame (``pc``).
 
     Every view is rendered first, the backbone and the geometric backend run after: interleaving
     EGL rendering with OpenMP/torch calls makes the first parallel call after each render wait
     ~0.1 s for its thread pool on a loaded CPU."""
-    S = int(cfg.image_size)
-    n_raw = len(pts_raw)
     t_render = t_geo = 0.0
     n_views = 0
-    views: list[dict] = []
+    views: list[QueryView] = []
     for direction in viewpoints(cfg.icosphere_subdivisions):
-        R, t = look_at(centre, direction, dist)
+        R, t = look_at(rig.centre, direction, rig.dist)
         ta = time.perf_counter()
-        out = renderer.render([(key, R, t)], K, color=True, depth=True)
+        out = renderer.render([(rig.key, R, t)], rig.K, color=True, depth=True)
         t_render += time.perf_counter() - ta
-        depth = out.depth
-        obj_mask = depth > 0
-        if not obj_mask.any():
+        if not (out.depth > 0).any():
             continue
         n_views += 1
-        pc = pts_raw @ R.T + t
-        uv = project(pc, K)
-        iu, iv = np.round(uv[:, 0]).astype(np.int64), np.round(uv[:, 1]).astype(np.int64)
-        inb = (iu >= 0) & (iu < S) & (iv >= 0) & (iv < S) & (pc[:, 2] > 0)
-        zr = np.zeros(n_raw, np.float32)
-        zr[inb] = depth[iv[inb], iu[inb]]
-        vis = inb & (zr > 0) & (np.abs(pc[:, 2] - zr) < tol)
-        idx = np.nonzero(vis)[0]
-        if len(idx) == 0:
+        view = _view_of(out, R, t, pts_raw, nrm_raw, rig, cfg)
+        if view is None:
             continue
-        if cfg.view_weight == "cosine":
-            ray = pc[idx] / np.linalg.norm(pc[idx], axis=1, keepdims=True)
-            w = np.abs(np.einsum("ij,ij->i", nrm_raw[idx] @ R.T, ray))
-        else:
-            w = np.ones(len(idx))
-        box = square_box(obj_mask)
-        view = dict(crop=crop_square(normalized_pixels(out.color, obj_mask, cfg.photometric), box, cfg.crop_size),
-                    idx=idx, w=w,
-                    xy=image_to_crop(uv[idx], box, cfg.crop_size))
-        if from_views:  # the view's visible surface, voxelised like a target's depth cloud (camera frame)
+        if rig.from_views:  # the view's visible surface, voxelised like a target's depth cloud (camera frame)
             tg = time.perf_counter()
-            vpts, _ = depth_to_points(depth, K, obj_mask)
-            view.update(support=vpts[voxel_support(vpts, voxel)], pc=pc[idx])
+            vpts, _ = depth_to_points(out.depth, rig.K, out.depth > 0)
+            view.support = vpts[voxel_support(vpts, rig.voxel)]
             t_geo += time.perf_counter() - tg
+        else:
+            view.pc = None
         views.append(view)
     return views, n_views, t_render, t_geo
 
 
-def _encode_views(views: list[dict], visual, cfg: QueryConfig, acc, wsum, counts) -> None:
+def _encode_views(views: list[QueryView], visual, cfg: QueryConfig, acc, wsum, counts) -> None:
     """Visual features of the views' samples, in batches of ``n_views_batch`` crops, accumulated
     (weighted) into ``acc`` / ``wsum`` / ``counts`` per sample; each view's crop is dropped once used."""
     for b in range(0, len(views), max(1, int(cfg.n_views_batch))):
         batch = views[b : b + max(1, int(cfg.n_views_batch))]
-        fmap = rotation_averaged_features(visual, np.stack([v["crop"] for v in batch]), int(cfg.vis_rotations))
-        feats = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [v["xy"] for v in batch])
+        fmap = rotation_averaged_features(visual, np.stack([v.crop for v in batch]), int(cfg.vis_rotations))
+        feats = visual.features_at(fmap, (cfg.crop_size, cfg.crop_size), [v.xy for v in batch])
         for v, fv in zip(batch, feats):
-            acc[v["idx"]] += v["w"][:, None] * fv
-            wsum[v["idx"]] += v["w"]
-            counts[v["idx"]] += 1
-            del v["crop"]
+            acc[v.idx] += v.w[:, None] * fv
+            wsum[v.idx] += v.w
+            counts[v.idx] += 1
+            v.crop = None
 
 
 def _geo_from_views(keep, views, wsum, pts_raw, nrm_raw, radii, voxel, normal_radius, geometric) -> list:
@@ -283,12 +341,12 @@ def _geo_from_views(keep, views, wsum, pts_raw, nrm_raw, radii, voxel, normal_ra
     keep_set[keep] = True
     geo_acc = [np.zeros((n_raw, geometric.dim), np.float64) for _ in radii]
     for v in views:
-        sel = keep_set[v["idx"]]  # descriptors only where needed
+        sel = keep_set[v.idx]  # descriptors only where needed
         if not sel.any():
             continue
-        sup_n = estimate_normals(v["support"], normal_radius, towards=np.zeros(3))
-        for s_i, f in enumerate(geometric.describe_scales(v["support"], sup_n, v["pc"][sel], radii)):
-            geo_acc[s_i][v["idx"][sel]] += v["w"][sel, None] * f
+        sup_n = estimate_normals(v.support, normal_radius, towards=np.zeros(3))
+        for s_i, f in enumerate(geometric.describe_scales(v.support, sup_n, v.pc[sel], radii)):
+            geo_acc[s_i][v.idx[sel]] += v.w[sel, None] * f
     return [(a[keep] / wsum[keep, None]).astype(np.float32) for a in geo_acc]
 
 
@@ -302,6 +360,28 @@ def _geo_from_model(keep, views, wsum, pts_raw, nrm_raw, radii, voxel, normal_ra
 
 GEO_SOURCES = {"views": _geo_from_views, "model": _geo_from_model}
 """``query.geo_source`` → the function computing the geometric descriptors of the kept samples."""
+
+
+def _kept_samples(counts: np.ndarray, wsum: np.ndarray, cfg: QueryConfig, obj, n_views: int) -> tuple:
+    """``(keep, n_visible)``: P_Q, the samples seen in >= V views (subsampled to ``cfg.n_points``), and how
+    many were seen (DataError when too few)."""
+    seen = np.nonzero((counts >= cfg.min_views) & (wsum > 0))[0]
+    n_visible = int(len(seen))
+    if n_visible < max(3, len(cfg.geo_scales) * cfg.geo_dim // 8):
+        raise DataError(
+            f"query_features: obj {obj.obj_id}: only {n_visible} of {len(counts)} surface samples are visible in "
+            f">= {cfg.min_views} of {n_views} views (check the model's scale/units and query.visibility_tol_rel)"
+        )
+    return seen[subsample_indices(n_visible, cfg.n_points, seed=0)], n_visible
+
+
+def _fused(f_vis: np.ndarray, f_geo: list, visual, geometric, cfg: QueryConfig) -> tuple:
+    """PCA + fusion: ``(fused features, visual PCA basis, geometric PCA bases)``."""
+    vis_pca = fit_pca(f_vis, len(cfg.geo_scales) * cfg.geo_dim, what=f"{visual.name} visual features")
+    what = f"{geometric.name} descriptors"
+    geo_pcas = [fit_pca(g, cfg.geo_dim, what=what) if cfg.geo_pca else identity_basis(g.shape[1], cfg.geo_dim, what)
+                for g in f_geo]
+    return fused_features(f_vis, f_geo, vis_pca, geo_pcas), vis_pca, geo_pcas
 
 
 def query_features(
@@ -325,46 +405,28 @@ def query_features(
         DataError: the model cannot be sampled or too few points are visible in >= V views.
     """
     t0 = time.perf_counter()
-    S = int(cfg.image_size)
     _check_inputs(cfg, obj, renderer)
     d = float(obj.diameter)
-    n_scales = len(cfg.geo_scales)
 
     pts_raw, nrm_raw = poisson_samples(mesh, cfg.n_points_raw)
     n_raw = len(pts_raw)
 
     # ---- views: render, crop, encode, back-project
-    key = _mesh_key(mesh)
-    renderer.add_mesh(key, mesh)
-    verts = np.asarray(mesh.vertices, dtype=np.float64)
-    centre = (verts.min(0) + verts.max(0)) / 2.0
-    f = float(S)
-    K = np.array([[f, 0.0, (S - 1) / 2.0], [0.0, f, (S - 1) / 2.0], [0.0, 0.0, 1.0]])
-    dist = f * d / (cfg.object_fill * S)
-    tol = cfg.visibility_tol_rel * d
-    from_views = cfg.geo_source == "views"
-    voxel = cfg.geo_voxel_rel * d
+    rig = _view_rig(mesh, d, cfg)
+    renderer.add_mesh(rig.key, mesh)
+    voxel = rig.voxel
     normal_radius = cfg.normal_radius_rel * d
     radii = np.asarray([s * d for s in cfg.geo_scales], dtype=np.float32)
     acc = np.zeros((n_raw, visual.dim), np.float64)
     wsum = np.zeros(n_raw, np.float64)
     counts = np.zeros(n_raw, np.int32)
 
-    views, n_views, t_render, t_geo = _render_views(renderer, key, pts_raw, nrm_raw, centre, K, dist, tol, voxel,
-                                                    from_views, cfg)
+    views, n_views, t_render, t_geo = _render_views(renderer, rig, pts_raw, nrm_raw, cfg)
     ta = time.perf_counter()
     _encode_views(views, visual, cfg, acc, wsum, counts)
     t_visual = time.perf_counter() - ta
 
-    # ---- P_Q: points seen in >= V views
-    seen = np.nonzero((counts >= cfg.min_views) & (wsum > 0))[0]
-    n_visible = int(len(seen))
-    if n_visible < max(3, n_scales * cfg.geo_dim // 8):
-        raise DataError(
-            f"query_features: obj {obj.obj_id}: only {n_visible} of {n_raw} surface samples are visible in "
-            f">= {cfg.min_views} of {n_views} views (check the model's scale/units and query.visibility_tol_rel)"
-        )
-    keep = seen[subsample_indices(n_visible, cfg.n_points, seed=0)]
+    keep, n_visible = _kept_samples(counts, wsum, cfg, obj, n_views)
     f_vis = (acc[keep] / wsum[keep, None]).astype(np.float32)
 
     # ---- geometric descriptors from the voxelised raw cloud
@@ -372,12 +434,7 @@ def query_features(
     f_geo = GEO_SOURCES[cfg.geo_source](keep, views, wsum, pts_raw, nrm_raw, radii, voxel, normal_radius, geometric)
     t_geo += time.perf_counter() - tg
 
-    # ---- PCA + fusion
-    vis_pca = fit_pca(f_vis, n_scales * cfg.geo_dim, what=f"{visual.name} visual features")
-    what = f"{geometric.name} descriptors"
-    geo_pcas = [fit_pca(g, cfg.geo_dim, what=what) if cfg.geo_pca else identity_basis(g.shape[1], cfg.geo_dim, what)
-                for g in f_geo]
-    feats = fused_features(f_vis, f_geo, vis_pca, geo_pcas)
+    feats, vis_pca, geo_pcas = _fused(f_vis, f_geo, visual, geometric, cfg)
 
     return QueryFeatures(
         obj_id=int(obj.obj_id),

@@ -198,6 +198,27 @@ def _provenance(target: TargetFeatures, candidate: Candidate | None) -> dict:
             "mask_score": float(candidate.score), "det_index": int(candidate.det_index)}
 
 
+def _check_inputs(cfg: RefinementConfig, appearance) -> None:
+    """ConfigError for a score or ICP method refined_pose does not know, or render-and-compare without its inputs."""
+    if cfg.score not in SCORES:
+        raise ConfigError(f"refinement.score: unknown score {cfg.score!r}; expected one of {SCORES}")
+    if cfg.icp_method not in ICP_METHODS:
+        raise ConfigError(f"refinement.icp_method: unknown method {cfg.icp_method!r}; expected one of {ICP_METHODS}")
+    if cfg.render_compare and appearance is None:
+        raise ConfigError("refinement.render_compare = true needs the image, mask, mesh, renderer and visual backend "
+                          "(refined_pose(..., appearance=AppearanceInputs(...))); set it false to score without them")
+
+
+def _hypotheses(coarse: CoarsePose) -> list[tuple]:
+    """``[(R, t, s_feat, inlier_ratio)]`` to refine: the coarse pose, or each of its hypotheses
+    (``matching.n_hypotheses > 1``: refine each, keep the best S_final)."""
+    if len(getattr(coarse, "hyp_R", ())) > 1:
+        return [(np.asarray(R_, np.float64), np.asarray(t_, np.float64), float(f_), float(r_))
+                for R_, t_, f_, r_ in zip(coarse.hyp_R, coarse.hyp_t, coarse.hyp_s_feat, coarse.hyp_inlier_ratio)]
+    return [(np.asarray(coarse.R, dtype=np.float64), np.asarray(coarse.t, dtype=np.float64),
+             float(coarse.s_feat), float(coarse.inlier_ratio))]
+
+
 def refined_pose(
     coarse: CoarsePose,
     target: TargetFeatures,
@@ -225,14 +246,8 @@ def refined_pose(
         :class:`RefinedPose` (``valid=False`` and scores 0 if the coarse pose was invalid).
     """
     t0 = time.perf_counter()
-    if cfg.score not in SCORES:
-        raise ConfigError(f"refinement.score: unknown score {cfg.score!r}; expected one of {SCORES}")
+    _check_inputs(cfg, appearance)
     method = cfg.icp_method
-    if method not in ICP_METHODS:
-        raise ConfigError(f"refinement.icp_method: unknown method {method!r}; expected one of {ICP_METHODS}")
-    if cfg.render_compare and appearance is None:
-        raise ConfigError("refinement.render_compare = true needs the image, mask, mesh, renderer and visual backend "
-                          "(refined_pose(..., appearance=AppearanceInputs(...))); set it false to score without them")
     p_t, f_t = target_arrays(target)
     p_q, f_q, diameter = query_arrays(query)
     dense = np.asarray(target.dense_points, dtype=np.float64).reshape(-1, 3)
@@ -247,11 +262,7 @@ def refined_pose(
                            s_coarse=0.0, s_fine=0.0, s_icp=0.0, s_final=0.0, s_icp_visible=0.0, icp_fitness=0.0,
                            icp_rmse=0.0, n_icp_source=0, valid=False, seconds=time.perf_counter() - t0, **common)
 
-    hyps = [(np.asarray(coarse.R, dtype=np.float64), np.asarray(coarse.t, dtype=np.float64),
-             float(coarse.s_feat), float(coarse.inlier_ratio))]
-    if len(getattr(coarse, "hyp_R", ())) > 1:  # matching.n_hypotheses > 1: refine each, keep the best S_final
-        hyps = [(np.asarray(R_, np.float64), np.asarray(t_, np.float64), float(f_), float(r_))
-                for R_, t_, f_, r_ in zip(coarse.hyp_R, coarse.hyp_t, coarse.hyp_s_feat, coarse.hyp_inlier_ratio)]
+    hyps = _hypotheses(coarse)
     tgt_pcd = _pcd(dense)
     if method == "point_to_plane" and len(dense) >= MIN_ICP_POINTS:
         tgt_pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=20))

@@ -14,7 +14,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = ("stages", "pipelines", "evaluation", "reports")
-MAX_LINES = 80
+MAX_LINES = 60
 MARK = "# long function:"
 
 
@@ -61,9 +61,9 @@ def long_functions(root: Path = ROOT, max_lines: int = MAX_LINES) -> list[tuple[
 def test_code_lines_counts_code_only():
     src = 'def f(x):\n    """Doc\n    more."""\n    # a comment\n\n    y = x  # trailing\n    return y\n'
     assert code_lines(src, ast.parse(src).body[0]) == 3
-    long_src = "def g():\n" + "    x = 1\n" * 81
+    long_src = "def g():\n" + "    x = 1\n" * 61
     tree = ast.parse(long_src)
-    assert code_lines(long_src, tree.body[0]) == 82 and reason(long_src, tree.body[0]) is None
+    assert code_lines(long_src, tree.body[0]) == 62 and reason(long_src, tree.body[0]) is None
     marked = "# long function: one table\n" + long_src
     assert reason(marked, ast.parse(marked).body[0]) == "one table"
 

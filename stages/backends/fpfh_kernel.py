@@ -189,10 +189,9 @@ def _spfh(p, nr, r2s, pi, pj, pd):
 
 
 @_njit
-def _fpfh_at(r2s, at, pi, pj, pd, spfh, nn):
-    """FPFH at the points ``at``: (R, len(at), 33) float32."""
-    n = spfh.shape[1]
-    nrad = r2s.shape[0]
+def _neighbour_csr(n, at, pi, pj, pd):
+    """The neighbour lists (CSR) of the points ``at`` only, from the pairs ``(pi, pj)`` at squared distances
+    ``pd``: ``(start (n + 1,), neighbours, their squared distances)``."""
     want = np.zeros(n, np.bool_)
     want[at] = True
     start = np.zeros(n + 1, np.int64)  # neighbour lists (CSR) of the wanted points only
@@ -217,6 +216,15 @@ def _fpfh_at(r2s, at, pi, pj, pd, spfh, nn):
             nb[fill[j]] = i
             nd[fill[j]] = pd[q]
             fill[j] += 1
+    return start, nb, nd
+
+
+@_njit
+def _fpfh_at(r2s, at, pi, pj, pd, spfh, nn):
+    """FPFH at the points ``at``: (R, len(at), 33) float32."""
+    n = spfh.shape[1]
+    nrad = r2s.shape[0]
+    start, nb, nd = _neighbour_csr(n, at, pi, pj, pd)
     out = np.zeros((nrad, at.shape[0], 33), np.float32)
     acc = np.empty(33, np.float64)
     for u in range(at.shape[0]):

@@ -1,5 +1,7 @@
-"""The evaluation package's modules import each other without cycles (function-level imports
-included: a lazy import hides a cycle from Python, not from a reader)."""
+"""The layering: every package imports only what the layout table of docs/index.md allows (DESIGN's table:
+``core <- datasets <- stages <- pipelines``; evaluation and reports never import stages or pipelines), dask and
+mlflow stay in their modules, and the evaluation package's modules import each other without cycles
+(function-level imports included everywhere: a lazy import hides a dependency from Python, not from a reader)."""
 import ast
 from pathlib import Path
 
@@ -53,3 +55,98 @@ def test_no_import_cycles():
 def test_cycle_finder_finds_one():
     assert _cycle({"a": {"b"}, "b": {"a"}}) in (["a", "b", "a"], ["b", "a", "b"])
     assert _cycle({"a": {"b"}, "b": set()}) is None
+
+
+# -- the layering of the whole tree (docs/index.md's table) ------------------------------------------
+
+ROOT = PKG.parent
+TABLE = ROOT / "docs" / "index.md"
+THIRD_PARTY_OWNERS = {"dask": {"pipelines/scheduling.py"}, "distributed": {"pipelines/scheduling.py"},
+                      "mlflow": {"pipelines/*", "reports/runs.py"}}
+"""Who may import a third-party package the layering confines (DESIGN: dask in one module; mlflow written by
+pipelines/, read by reports/ through one module)."""
+
+
+def layering_table(text: str) -> dict[str, set[str]]:
+    """``{package: the bopbench packages it may import}`` from the docs' layout table (``core/ | ... | core,
+    datasets (types)``): ``everything`` = every package; ``datasets (types)`` = only ``datasets.types``."""
+    rows = [r.strip().strip("|").split("|") for r in text.splitlines() if r.startswith("| `")]
+    pkgs = {r[0].strip().strip("`/") for r in rows}
+    out = {}
+    for r in rows:
+        name, allowed = r[0].strip().strip("`/"), r[-1].strip()
+        if allowed == "everything":
+            out[name] = set(pkgs)
+            continue
+        parts = {a.strip() for a in allowed.split(",")}
+        out[name] = {name} | {a.replace(" (types)", ".types") for a in parts if a.split(" ")[0] in pkgs}
+    return out
+
+
+def bopbench_imports(path: Path, package: str) -> set[str]:
+    """The bopbench modules ``path`` imports (function-level included), as ``pkg`` or ``pkg.module``."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        names = []
+        if isinstance(node, ast.Import):
+            names = [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            names = [f"bopbench.{package}"] if node.level else [node.module or ""]
+        out |= {".".join(n.split(".")[1:3]) for n in names if n.startswith("bopbench.")}
+    return out
+
+
+def third_party_imports(path: Path) -> set[str]:
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            out |= {a.name.split(".")[0] for a in node.names}
+        elif isinstance(node, ast.ImportFrom) and not node.level and node.module:
+            out.add(node.module.split(".")[0])
+    return out
+
+
+def _allowed(module: str, allowed: set[str]) -> bool:
+    return module.split(".")[0] in allowed or module in allowed
+
+
+def _owned(rel: str, owners: set[str]) -> bool:
+    return any(rel == o or (o.endswith("/*") and rel.startswith(o[:-1])) for o in owners)
+
+
+def test_the_table_is_read_as_written():
+    table = layering_table(TABLE.read_text())
+    assert set(table) == {"core", "datasets", "stages", "pipelines", "evaluation", "reports"}
+    assert table["core"] == {"core"} and table["stages"] == {"stages", "core", "datasets.types"}
+    assert table["pipelines"] == set(table) and table["reports"] == {"reports", "core", "datasets", "evaluation"}
+
+
+def test_every_package_imports_only_what_the_table_allows():
+    table = layering_table(TABLE.read_text())
+    bad = []
+    for package, allowed in sorted(table.items()):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            for mod in sorted(bopbench_imports(path, package)):
+                if not _allowed(mod, allowed):
+                    bad.append(f"{path.relative_to(ROOT)} imports bopbench.{mod}")
+    assert not bad, "imports against the layering table of docs/index.md: " + "; ".join(bad)
+
+
+def test_dask_and_mlflow_stay_where_they_belong():
+    bad = []
+    for package in ("core", "datasets", "stages", "pipelines", "evaluation", "reports"):
+        for path in sorted((ROOT / package).rglob("*.py")):
+            rel = str(path.relative_to(ROOT))
+            for lib in sorted(third_party_imports(path) & set(THIRD_PARTY_OWNERS)):
+                if not _owned(rel, THIRD_PARTY_OWNERS[lib]):
+                    bad.append(f"{rel} imports {lib}")
+    assert not bad, bad
+
+
+def test_the_checks_catch_a_wrong_import(tmp_path):
+    f = tmp_path / "m.py"
+    f.write_text("def f():\n    from bopbench.pipelines.run import run_benchmark\n    import mlflow\n")
+    table = layering_table(TABLE.read_text())
+    assert bopbench_imports(f, "stages") == {"pipelines.run"} and not _allowed("pipelines.run", table["stages"])
+    assert not _allowed("datasets.bop", table["stages"]) and _allowed("datasets.types", table["stages"])
+    assert "mlflow" in third_party_imports(f) and not _owned("reports/page.py", THIRD_PARTY_OWNERS["mlflow"])

@@ -276,7 +276,7 @@ class NodeInputs:
     def _segmenter(self):
         return self.spec.unit
 
-    def _detections(self):
+    def _segmenter_detections(self):
         from bopbench.datasets.detections import read_detections
 
         return read_detections(self.spec.arg)
@@ -296,7 +296,7 @@ class NodeInputs:
     def _image(self):
         return load_image(self.ctx, *self.spec.unit)
 
-    def _rgb(self):
+    def _image_rgb(self):
         return self._image()[0]
 
     def _depth_mm(self):

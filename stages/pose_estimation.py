@@ -62,11 +62,11 @@ def candidate_seed(seed: int, cand_digest: str) -> int:
     return int(np.random.SeedSequence([int(seed), *words]).generate_state(1)[0])
 
 
-def candidate_target(rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, candidate: Candidate, query: object,
+def candidate_target(image_rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray, candidate: Candidate, query: object,
                      cfg: MethodConfig, visual: object, geometric: object) -> TargetFeatures:
     """Stage target_features: the target features of one candidate mask (raises what
     :func:`is_candidate_error` may skip)."""
-    return target_features(rgb, depth_mm, K, candidate, query, cfg.target, visual, geometric)
+    return target_features(image_rgb, depth_mm, K, candidate, query, cfg.target, visual, geometric)
 
 
 def candidate_coarse(target_features: TargetFeatures, query: object, cfg: MethodConfig, seed: int,
@@ -83,17 +83,17 @@ def refinement_needs(cfg: MethodConfig) -> tuple[str, ...]:
     base = ("matching", "target_features", "query", "cfg", "candidate")
     r = cfg.refinement
     if r.render_compare:
-        return base + ("obj", "rgb", "K", "mesh", "mesh_key", "visual")
+        return base + ("obj", "image_rgb", "K", "mesh", "mesh_key", "visual")
     return base + (("obj",) if r.sar else ())
 
 
 def candidate_refined(matching: CoarsePose, target_features: TargetFeatures, query: object, cfg: MethodConfig,
-                      candidate: Candidate | None, obj: object | None = None, rgb: np.ndarray | None = None,
+                      candidate: Candidate | None, obj: object | None = None, image_rgb: np.ndarray | None = None,
                       K: np.ndarray | None = None, mesh: object | None = None, mesh_key: str = "",
                       visual: object | None = None) -> RefinedPose:
-    """Stage refinement: the refined, scored pose of the coarse pose ``matching``; obj, rgb, K, mesh, its
+    """Stage refinement: the refined, scored pose of the coarse pose ``matching``; obj, image_rgb, K, mesh, its
     content key and the visual backend: for SAR and render-and-compare (:func:`refinement_needs`)."""
-    image = (rgb, K) if rgb is not None else None
+    image = (image_rgb, K) if image_rgb is not None else None
     kw = refinement_inputs(cfg, candidate, obj, image, mesh, mesh_key, lambda: visual)
     return refined_pose(matching, target_features, query, cfg.refinement, candidate, **kw)
 
@@ -157,9 +157,10 @@ def image_nms(candidates: ImageCandidates, refinement: list, cfg: MethodConfig) 
     return FinalPoses.of(image_final_poses(by_object(candidates, refinement), candidates.inst_count, nms_rule(cfg)))
 
 
-def segmenter_candidates(segmenter: str, detections: list, targets: list, cfg: MethodConfig) -> SegmenterCandidates:
+def segmenter_candidates(segmenter: str, segmenter_detections: list, targets: list,
+                         cfg: MethodConfig) -> SegmenterCandidates:
     """Stage ingestion: the candidate masks of one segmenter over every target image."""
-    return SegmenterCandidates(candidate_masks({segmenter: detections}, targets, cfg.ingestion, cfg.task))
+    return SegmenterCandidates(candidate_masks({segmenter: segmenter_detections}, targets, cfg.ingestion, cfg.task))
 
 
 def ensemble_candidates(ingestion: list, cfg: MethodConfig) -> ImageCandidates:
@@ -194,9 +195,9 @@ def _refinement_config(cfg: MethodConfig) -> dict:
 
 
 _S = "bopbench.stages."
-_CAND = ("candidate", "target_features", "matching", "refinement")
 REGISTRY = Registry((
-    StageSpec(stage_name("ingestion", STAGE_NAMES), segmenter_candidates, ("segmenter", "detections", "targets", "cfg"),
+    StageSpec(stage_name("ingestion", STAGE_NAMES), segmenter_candidates,
+              ("segmenter", "segmenter_detections", "targets", "cfg"),
               SegmenterCandidates, lambda cfg: {"ingestion": dataclasses.asdict(cfg.ingestion), "task": cfg.task},
               (_S + "segmentation_ingestion",)),
     StageSpec(stage_name("candidates", STAGE_NAMES), ensemble_candidates, ("ingestion", "cfg"), ImageCandidates,
@@ -205,7 +206,7 @@ REGISTRY = Registry((
               QueryFeatures, lambda cfg: {"query": dataclasses.asdict(cfg.query), "backends": backend_fields(cfg)},
               (_S + "query_caching", _S + "backends", "bopbench.core.renderer")),
     StageSpec(stage_name("target_features", STAGE_NAMES), candidate_target,
-              ("rgb", "depth_mm", "K", "candidate", "query", "cfg", "visual", "geometric"), TargetFeatures,
+              ("image_rgb", "depth_mm", "K", "candidate", "query", "cfg", "visual", "geometric"), TargetFeatures,
               lambda cfg: {"target": dataclasses.asdict(cfg.target), "backends": backend_fields(cfg)},
               (_S + "target_features", _S + "backends", _S + "query_caching"),
               inputs=("image", "candidate", "query"), skips=True),
@@ -253,7 +254,7 @@ def candidate_pose(
     :func:`is_candidate_error` accepts gives an invalid pose with its ``reason``.
     """
     seed = cfg.seed if seed is None else seed
-    values = dict(rgb=rgb, depth_mm=depth_mm, K=K, candidate=candidate, query=query, cfg=cfg, visual=visual,
+    values = dict(image_rgb=rgb, depth_mm=depth_mm, K=K, candidate=candidate, query=query, cfg=cfg, visual=visual,
                   geometric=geometric, seed=candidate_seed(seed, candidate_digest(candidate)), obj=obj, mesh=mesh,
                   mesh_key=_mesh_key(mesh))
     res, secs, why = run_candidate(REGISTRY, values, cfg)

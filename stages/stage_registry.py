@@ -14,9 +14,9 @@ downstream stages skip too) instead of failing its image.
 
 Named inputs (``StageSpec.needs``; a callable ``cfg -> names`` where the configuration decides):
 ``cfg`` (the MethodConfig), ``candidate`` (the Candidate), ``candidates`` (the image's ImageCandidates),
-``rgb`` / ``depth_mm`` / ``K`` (the image), ``query`` (the candidate's object's QueryFeatures), ``obj`` (its
+``image_rgb`` / ``depth_mm`` / ``K`` (the image), ``query`` (the candidate's object's QueryFeatures), ``obj`` (its
 ObjectInfo), ``mesh`` / ``mesh_key`` (its model and a content key of it), ``visual`` / ``geometric`` (the
-backends), ``seed`` (the candidate's RANSAC seed), ``segmenter`` / ``detections`` / ``targets`` (ingestion),
+backends), ``seed`` (the candidate's RANSAC seed), ``segmenter`` / ``segmenter_detections`` / ``targets`` (ingestion),
 or the name of an earlier stage: its result (for an image stage and a per-candidate upstream stage:
 the list of its results in the candidates entry's order, None for a skipped candidate).
 

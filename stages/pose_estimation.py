@@ -18,15 +18,16 @@ import numpy as np
 from bopbench.core.stage_names import STAGE_NAMES, stage_name
 from bopbench.stages.backends.device import device_kind
 from bopbench.stages.config import MethodConfig
-from bopbench.stages.matching import CoarsePose, coarse_pose, pose_symmetries
-from bopbench.stages.nms import final_poses
-from bopbench.stages.query_caching import QueryFeatures, query_features
-from bopbench.stages.refinement import RefinedPose, refined_pose, refinement_inputs
 from bopbench.stages.segmentation_ingestion import (Candidate, ImageCandidates, SegmenterCandidates,
                                                     candidate_digest, candidate_masks, union_candidates)
-from bopbench.stages.stage_registry import (Registry, StageSpec, is_candidate_error, run_candidate,  # noqa: F401
-                                            run_image)
-from bopbench.stages.target_features import TargetFeatures, target_features
+from bopbench.stages.stage_registry import (LazyType, Registry, StageSpec, is_candidate_error,  # noqa: F401
+                                            run_candidate, run_image)
+
+# the stage modules (torch, Open3D, numba) are imported where a stage runs, not when the registry is read
+TargetFeatures = LazyType("bopbench.stages.target_features", "TargetFeatures")
+CoarsePose = LazyType("bopbench.stages.matching", "CoarsePose")
+RefinedPose = LazyType("bopbench.stages.refinement", "RefinedPose")
+QueryFeatures = LazyType("bopbench.stages.query_caching", "QueryFeatures")
 
 
 @dataclass(frozen=True)
@@ -46,7 +47,7 @@ class CandidatePose:
 
 def invalid_pose(candidate: Candidate, diameter: float, score_kind: str, reason_seconds: float = 0.0) -> RefinedPose:
     """A RefinedPose with ``valid=False`` and zero scores for a candidate that yielded no target points."""
-    return RefinedPose(
+    return RefinedPose.type()(
         R=np.eye(3), t=np.zeros(3), s_coarse=0.0, s_fine=0.0, s_icp=0.0, s_final=0.0, s_icp_visible=0.0,
         icp_fitness=0.0, icp_rmse=0.0, n_icp_source=0, n_dense=0, valid=False, seconds=reason_seconds,
         coarse_seconds=0.0, obj_id=int(candidate.obj_id), segmenter=candidate.segmenter,
@@ -66,6 +67,8 @@ def candidate_target(image_rgb: np.ndarray, depth_mm: np.ndarray, K: np.ndarray,
                      cfg: MethodConfig, visual: object, geometric: object) -> TargetFeatures:
     """Stage target_features: the target features of one candidate mask (raises what
     :func:`is_candidate_error` may skip)."""
+    from bopbench.stages.target_features import target_features
+
     return target_features(image_rgb, depth_mm, K, candidate, query, cfg.target, visual, geometric)
 
 
@@ -73,6 +76,8 @@ def candidate_coarse(target_features: TargetFeatures, query: object, cfg: Method
                      obj: object | None = None) -> CoarsePose:
     """Stage matching: the coarse pose; ``seed`` = :func:`candidate_seed`; obj: the ObjectInfo (its
     symmetries; None: asymmetric)."""
+    from bopbench.stages.matching import coarse_pose, pose_symmetries
+
     syms = pose_symmetries(obj) if obj is not None else None
     return coarse_pose(target_features, query, cfg.matching, seed, device=cfg.backends.device, symmetries=syms)
 
@@ -93,6 +98,8 @@ def candidate_refined(matching: CoarsePose, target_features: TargetFeatures, que
                       visual: object | None = None) -> RefinedPose:
     """Stage refinement: the refined, scored pose of the coarse pose ``matching``; obj, image_rgb, K, mesh, its
     content key and the visual backend: for SAR and render-and-compare (:func:`refinement_needs`)."""
+    from bopbench.stages.refinement import refined_pose, refinement_inputs
+
     image = (image_rgb, K) if image_rgb is not None else None
     kw = refinement_inputs(cfg, candidate, obj, image, mesh, mesh_key, lambda: visual)
     return refined_pose(matching, target_features, query, cfg.refinement, candidate, **kw)
@@ -118,6 +125,8 @@ def by_object(candidates: ImageCandidates, poses: list) -> dict[int, list]:
 
 def nms_rule(cfg: MethodConfig, task: str | None = None) -> Callable:
     """The pipeline's NMS of one object's poses: each pose's own diameter, ``cfg.nms``, ``task`` (default ``cfg.task``)."""
+    from bopbench.stages.nms import final_poses
+
     return lambda poses, n: final_poses(poses, n, None, cfg.nms, cfg.task if task is None else task)
 
 
@@ -172,6 +181,7 @@ def ensemble_candidates(ingestion: list, cfg: MethodConfig) -> ImageCandidates:
 def object_query(mesh, obj, cfg: MethodConfig, visual, geometric) -> QueryFeatures:
     """Stage query_caching: the query features of one object model (offline)."""
     from bopbench.core.renderer import get_renderer
+    from bopbench.stages.query_caching import query_features
 
     renderer = get_renderer(cfg.query.image_size, cfg.query.image_size)
     return query_features(mesh, obj, cfg.query, visual, geometric, renderer)

@@ -49,6 +49,23 @@ def error_reason(exc: BaseException) -> str:
 
 
 @dataclasses.dataclass(frozen=True)
+class LazyType:
+    """A stage's result type named by module and class, imported on first use (reading a registry imports
+    no stage module)."""
+
+    module: str
+    name: str
+
+    def type(self) -> type:
+        import importlib
+
+        return getattr(importlib.import_module(self.module), self.name)
+
+    def from_arrays(self, d: dict):
+        return self.type().from_arrays(d)
+
+
+@dataclasses.dataclass(frozen=True)
 class StageSpec:
     """One stage of the pipeline, declared once.
 

@@ -74,7 +74,7 @@ def score_masks_into(ds, res, cands_by_image: dict, gt_by_scene: dict, n_boot: i
     """Add the mask scores and the loss classes to an evaluated
     :class:`~bopbench.pipelines.run.EnsembleResult` (its evaluation.json rewritten, its metrics
     updated); a failure is recorded in ``res.errors``. ``cache`` and ``stages`` (the run's cache and
-    stage set) give the stages' records the loss classes read; without them there are none."""
+    stage registry) give the stages' records the loss classes read; without them there are none."""
     from bopbench.core.digest import json_safe
 
     try:

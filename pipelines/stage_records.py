@@ -2,8 +2,8 @@
 (:mod:`bopbench.evaluation.loss_classes`): per candidate its coarse hypotheses and refined pose, per image
 its final poses (the results CSV's rows) with the segmenter each came from (the provenance sidecar).
 
-Everything is read back from the content-addressed cache through the stage set's own readers, so the
-records are the same on every scheduler and on a rerun from cache.
+Everything is read back from the content-addressed cache through the stages' declared result types
+(``registry.spec(stage).result``), so the records are the same on every scheduler and on a rerun from cache.
 """
 from __future__ import annotations
 
@@ -19,7 +19,7 @@ def _coarse(cache, stages, ck) -> tuple[np.ndarray, np.ndarray]:
     if not cache.has(k):
         return none
     try:
-        c = stages.coarse_from_arrays(cache.arrays(k))
+        c = stages.spec("matching").result.from_arrays(cache.arrays(k))
     except (KeyError, ValueError, IndexError):  # a skipped candidate has no coarse pose
         return none
     if not getattr(c, "valid", True):
@@ -36,8 +36,8 @@ def _refined(cache, stages, ck):
     if not cache.has(k):
         return None, None, -1
     try:
-        r = stages.refined_from_arrays(cache.arrays(k))
-        R, t, _ = stages.pose_of(r)
+        r = stages.spec("refinement").result.from_arrays(cache.arrays(k))
+        R, t = np.asarray(r.R, float), np.asarray(r.t, float)
     except (KeyError, ValueError, IndexError):
         return None, None, -1
     if not getattr(r, "valid", True):

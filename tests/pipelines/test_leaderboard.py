@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from toy_stages import ToyStages, add_mini_gt, make_mini_dataset
+from toy_stages import TOY_REGISTRY, add_mini_gt, make_mini_dataset
 
 from bopbench.pipelines.config import build_config
 from bopbench.pipelines.leaderboard import leaderboard_table, run_leaderboard
@@ -35,7 +35,7 @@ def three_root(tmp_path_factory) -> Path:
 
 def _opts(root: Path, d: Path, dataset: str, cfg, **kw) -> RunOptions:
     return RunOptions(dataset=dataset, bop_root=root, ensembles=ENSEMBLES, cfg=cfg, config_label=cfg.name,
-                      out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), metrics=("mssd", "mspd"),
+                      out_dir=d / "out", cache_dir=d / "cache", registry=TOY_REGISTRY, metrics=("mssd", "mspd"),
                       bootstrap=40, track=False, progress=False, threads=2, **kw)
 
 

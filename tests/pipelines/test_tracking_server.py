@@ -24,13 +24,13 @@ BENCH = textwrap.dedent("""
     import sys
     sys.path.insert(0, {here!r})
     from pathlib import Path
-    from toy_stages import ToyStages
+    from toy_stages import TOY_REGISTRY
     from bopbench.pipelines.config import build_config
     from bopbench.pipelines.run import RunOptions, run_benchmark
 
     root, d, uri = Path(sys.argv[1]), Path(sys.argv[2]), sys.argv[3]
     opts = RunOptions(dataset="mini", bop_root=root, ensembles=[("sa",), ("sa", "sb")], cfg=build_config(),
-                      out_dir=d / "out", cache_dir=d / "cache", stages=ToyStages(), evaluate=True,
+                      out_dir=d / "out", cache_dir=d / "cache", registry=TOY_REGISTRY, evaluate=True,
                       metrics=("mssd", "mspd"), bootstrap=20, tracking_uri=uri, experiment="srv", threads=1,
                       progress=False, run_name=d.name)
     run = run_benchmark(opts)

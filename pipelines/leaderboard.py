@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import threading
 import time
+from pathlib import Path
 
 from bopbench.core.errors import BopbenchError, ConfigError
 from bopbench.pipelines.scheduling import Executor
@@ -153,6 +154,7 @@ class LeaderboardResult:
     rounds: list  # the union graphs that ran (Round)
     wall_seconds: float
     datasets: list
+    bootstrap: object | None = None  # the jobs' BootstrapSettings (None: no intervals), for the mean's interval
 
 
 def job_name(opts) -> str:
@@ -230,7 +232,13 @@ def run_leaderboard(jobs: list, tracker=None) -> LeaderboardResult:
     if stops:
         raise stops[0]
     return LeaderboardResult(out, errors, shared.rounds, time.perf_counter() - t0,
-                             list(dict.fromkeys(o.dataset for o in jobs)))
+                             list(dict.fromkeys(o.dataset for o in jobs)), _bootstrap(jobs[0]))
+
+
+def _bootstrap(opts):
+    from bopbench.evaluation.bootstrap import BootstrapSettings
+
+    return BootstrapSettings(opts.bootstrap, opts.bootstrap_seed, opts.ci_level) if opts.bootstrap else None
 
 
 def leaderboard_cells(result: LeaderboardResult) -> list:
@@ -246,8 +254,23 @@ def leaderboard_cells(result: LeaderboardResult) -> list:
             t = r.metrics.get("mean_time", -1.0)
             cells.append(LeaderboardCell(dataset, config, r.label, score,
                                          (lo, hi) if lo is not None and hi is not None else None,
-                                         t if t > 0 else None, name, r.run_id, run.eval_skipped is None))
+                                         t if t > 0 else None, name, r.run_id, run.eval_skipped is None,
+                                         _draws(r, name, result.datasets.index(dataset), result.bootstrap)
+                                         if score is not None else None))
     return cells
+
+
+def _draws(res, score_name: str, dataset_index: int, settings):
+    """The score on each bootstrap resample of one ensemble's images, from its matches file (None without
+    one, or without a bootstrap); dataset ``i`` draws from seed + i, so the datasets resample independently."""
+    from bopbench.core.run_record import MATCHES_FILE
+    from bopbench.evaluation.bootstrap import score_draws
+    from bopbench.evaluation.image_matches import load_matches
+
+    path = Path(res.out_dir) / MATCHES_FILE
+    if settings is None or not path.exists():
+        return None
+    return score_draws(load_matches(path), score_name, settings, seed_offset=dataset_index)[1]
 
 
 def leaderboard_table(result: LeaderboardResult):

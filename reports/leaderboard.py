@@ -14,7 +14,7 @@ in-memory results (``bopbench.pipelines.leaderboard``) or the tracked runs
 from __future__ import annotations
 
 import html
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +35,8 @@ class LeaderboardCell:
         sec_per_image: mean seconds per image (segmentation + pose), None when unknown.
         score_name: ``AR`` or ``AP``.
         run_id: the tracked child run, None when the bench did not track.
+        draws: ``(B,)`` the score on each bootstrap resample of the dataset's images (None: not kept);
+            the rows' mean interval is taken over them.
     """
 
     dataset: str
@@ -46,6 +48,7 @@ class LeaderboardCell:
     score_name: str = "AR"
     run_id: str | None = None
     has_gt: bool | None = None  # whether the dataset has test GT (None: known from the score alone)
+    draws: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     @property
     def without_gt(self) -> bool:
@@ -62,6 +65,7 @@ class LeaderboardRow:
     intervals: tuple[tuple[float, float] | None, ...]
     mean: float | None  # plain mean over the table's datasets with GT; None if one of them is missing
     sec_per_image: float | None  # mean over every dataset of the row; None if one is missing
+    mean_interval: tuple[float, float] | None = None  # 95 % interval of the mean (see mean_interval)
 
     @property
     def fps(self) -> float | None:
@@ -87,6 +91,19 @@ class Leaderboard:
         return f"mean {self.score_name} ({', '.join(self.with_gt) or 'none'})"
 
 
+def mean_interval(cells: list[LeaderboardCell]) -> tuple[float, float] | None:
+    """The 95 % percentile interval of the plain mean of the cells' scores: each dataset's images
+    resampled on their own (the datasets are independent; each cell's ``draws`` come from its own seed),
+    the mean taken resample by resample. None unless every cell kept as many draws."""
+    from bopbench.evaluation.bootstrap import percentile_interval
+
+    draws = [c.draws for c in cells]
+    if not draws or any(d is None for d in draws) or len({len(d) for d in draws}) != 1:
+        return None
+    lo, hi = percentile_interval(np.mean(np.stack(draws), axis=0))
+    return (float(lo), float(hi)) if np.isfinite(lo) and np.isfinite(hi) else None
+
+
 def _row(cells: dict[str, LeaderboardCell], datasets: tuple[str, ...], with_gt: tuple[str, ...],
          config: str, ensemble: str) -> LeaderboardRow:
     scores = tuple(cells[d].score if d in cells else None for d in datasets)
@@ -95,7 +112,8 @@ def _row(cells: dict[str, LeaderboardCell], datasets: tuple[str, ...], with_gt: 
     mean = float(np.mean(gt_scores)) if gt_scores and all(s is not None for s in gt_scores) else None
     times = [cells[d].sec_per_image if d in cells else None for d in datasets]
     sec = float(np.mean(times)) if times and all(t is not None for t in times) else None
-    return LeaderboardRow(config, ensemble, scores, intervals, mean, sec)
+    mean_ci = mean_interval([cells[d] for d in with_gt]) if mean is not None else None
+    return LeaderboardRow(config, ensemble, scores, intervals, mean, sec, mean_ci)
 
 
 def leaderboard(cells: list[LeaderboardCell], datasets: list[str] | None = None) -> Leaderboard:
@@ -138,7 +156,8 @@ def format_leaderboard(table: Leaderboard) -> str:
     head = ["config · ensemble", *table.datasets, table.mean_label, "s/image", "FPS"]
     body = [[f"{r.config} · {r.ensemble}",
              *(_score_text(v, ci, d in table.with_gt, cis) for d, v, ci in zip(table.datasets, r.scores, r.intervals)),
-             fmt(r.mean), fmt(r.sec_per_image), fmt(r.fps, 2)] for r in table.rows]
+             _score_text(r.mean, r.mean_interval, True, cis), fmt(r.sec_per_image), fmt(r.fps, 2)]
+            for r in table.rows]
     widths = [max(len(x[j]) for x in [head, *body]) for j in range(len(head))]
     lines = ["  ".join(x[j].ljust(widths[j]) if j == 0 else x[j].rjust(widths[j]) for j in range(len(head)))
              for x in [head, *body]]
@@ -146,7 +165,8 @@ def format_leaderboard(table: Leaderboard) -> str:
     notes = [f"{table.mean_label}: the plain mean over the datasets with public test GT; s/image: the mean over "
              f"all the row's datasets (FPS = 1 / it)"]
     if cis:
-        notes.append(f"[low, high]: 95% percentile bootstrap interval of {table.score_name} over the images")
+        notes.append(f"[low, high]: 95% percentile bootstrap interval of {table.score_name} over the images; of the "
+                     "mean: each dataset's images resampled on their own, the mean taken per resample")
     if table.submission_only:
         notes.append(f"{SUBMISSION_ONLY}: {', '.join(table.submission_only)} ship without test GT; their scores "
                      "come from the BOP evaluation server (bopbench submit)")
@@ -157,7 +177,9 @@ def leaderboard_json(table: Leaderboard) -> dict:
     """The table as JSON-safe data (``leaderboard.json``, the report's data)."""
     return {"score_name": table.score_name, "datasets": list(table.datasets), "with_gt": list(table.with_gt),
             "submission_only": list(table.submission_only),
-            "rows": [{"config": r.config, "ensemble": r.ensemble, "mean": r.mean, "sec_per_image": r.sec_per_image,
+            "rows": [{"config": r.config, "ensemble": r.ensemble, "mean": r.mean,
+                      "mean_interval": list(r.mean_interval) if r.mean_interval else None,
+                      "sec_per_image": r.sec_per_image,
                       "fps": r.fps, "scores": dict(zip(table.datasets, r.scores)),
                       "intervals": {d: list(ci) if ci else None for d, ci in zip(table.datasets, r.intervals)}}
                      for r in table.rows]}
@@ -183,7 +205,9 @@ def leaderboard_html(table: Leaderboard) -> str:
             cells.append(f'<td class="num">{text}</td>')
         for v, best, digits in ((r.mean, best_mean, 3), (r.sec_per_image, best_t, 3), (r.fps, None, 2)):
             bold = v is not None and best is not None and np.isclose(v, best, rtol=0, atol=1e-12)
-            cells.append(f'<td class="num">{"<b>" if bold else ""}{fmt(v, digits)}{"</b>" if bold else ""}</td>')
+            ci = r.mean_interval if v is r.mean and r.mean is not None else None
+            extra = f'<br><span class="ci">[{ci[0]:.3f}, {ci[1]:.3f}]</span>' if ci is not None else ""
+            cells.append(f'<td class="num">{"<b>" if bold else ""}{fmt(v, digits)}{"</b>" if bold else ""}{extra}</td>')
         out.append(f"<tr>{''.join(cells)}</tr>")
     out.append("</tbody></table>")
     return "\n".join(out)

@@ -16,7 +16,7 @@ from toy_stages import TOY_REGISTRY, add_mini_gt, make_mini_dataset
 from bopbench.pipelines.config import build_config
 from bopbench.pipelines.leaderboard import leaderboard_table, run_leaderboard
 from bopbench.pipelines.run import RunOptions, run_benchmark
-from bopbench.reports.leaderboard import SUBMISSION_ONLY, format_leaderboard
+from bopbench.reports.leaderboard import SUBMISSION_ONLY, format_leaderboard, leaderboard_json
 
 ENSEMBLES = [("sa",), ("sa", "sb")]
 
@@ -133,3 +133,24 @@ def test_bench_datasets_refuses_before_anything_runs(three_root, tmp_path, capsy
     assert main([*args, "--datasets", "mini", "--synth-like", "--synth-root", str(tmp_path / "s")]) == 2
     assert "no synthetic stand-in for mini" in capsys.readouterr().err
     assert not (tmp_path / "out").exists() and not (tmp_path / "s").exists()
+
+
+def test_mean_interval_resamples_each_dataset_on_its_own(board):
+    from bopbench.core.run_record import MATCHES_FILE
+    from bopbench.evaluation.bootstrap import BootstrapSettings, percentile_interval, score_draws
+    from bopbench.evaluation.image_matches import load_matches
+
+    table = leaderboard_table(board)
+    settings = BootstrapSettings(40, 0)
+    for row in table.rows:
+        draws = []
+        for i, ds in enumerate(table.with_gt):  # dataset i of the table draws from seed + i
+            res = next(r for r in board.runs[(ds, row.config)].results if r.label == row.ensemble)
+            draws.append(score_draws(load_matches(res.out_dir / MATCHES_FILE), "AR", settings, seed_offset=i)[1])
+        want = percentile_interval((draws[0] + draws[1]) / 2)
+        assert row.mean_interval == pytest.approx(want, abs=1e-15)
+        assert row.mean_interval[0] <= row.mean <= row.mean_interval[1]
+    text = format_leaderboard(table)
+    lo, hi = table.rows[0].mean_interval
+    assert f"{table.rows[0].mean:.3f} [{lo:.3f}, {hi:.3f}]" in text
+    assert leaderboard_json(table)["rows"][0]["mean_interval"] == [lo, hi]

@@ -56,6 +56,8 @@ FAILURES_DIR = "failures"
 REPORT_DIR = "report"
 MATCHES_ARTIFACT = f"{EVAL_DIR}/{MATCHES_FILE}"
 """The per-image matching results a run logs beside its evaluation (paired comparisons)."""
+EVALUATION_ARTIFACT = f"{EVAL_DIR}/{EVALUATION_FILE}"
+"""A run's evaluation.json as logged (the report reads its per-target loss classes)."""
 
 
 def evaluation_artifacts(csv_path: Path, out_dir: Path) -> list[tuple[Path, str]]:

@@ -45,14 +45,6 @@ def gpu_resources(cfg, registry) -> GpuResources | None:
     return GpuResources(device_stages(cfg, registry))
 
 
-def annotated(graph: dict, resources: GpuResources):
-    """``graph`` as a one-layer Dask HighLevelGraph whose nodes carry their ``resources`` annotation."""
-    from dask.highlevelgraph import HighLevelGraph, MaterializedLayer
-
-    layer = MaterializedLayer(dict(graph), annotations={"resources": resources})
-    return HighLevelGraph({"bopbench": layer}, {"bopbench": set()})
-
-
 def check_gpu_workers(client, graph: dict, resources: GpuResources) -> None:
     """ConfigError (never a wait without end) when GPU nodes are to run and no worker declares the resource."""
     if not any(resources(k) for k in graph):

@@ -107,10 +107,11 @@ class Executor:
         return f"threaded:{self.threads or 'auto'}"
 
     def __enter__(self) -> "Executor":
-        if self.workers is None and self.scheduler is None:
-            from bopbench.pipelines.threads import pin_threads
+        from bopbench.pipelines.threads import pin_threads
 
-            pin_threads()  # from this thread, before the node threads (see pin_threads)
+        # from this thread, before any node thread: the threaded scheduler's, or an in-process Dask
+        # worker's (LocalCluster(processes=False)), which could not pin BLAS itself (see pin_threads)
+        pin_threads()
         if self.workers is not None or self.scheduler is not None:
             from distributed import Client, LocalCluster
 
@@ -227,7 +228,7 @@ class Executor:
 
         submitted = graph
         if self.resources is not None:  # GPU nodes to the workers that declare the resource
-            from bopbench.pipelines.gpu_resources import annotated, check_gpu_workers
+            from bopbench.pipelines.gpu_resources import check_gpu_workers
 
             check_gpu_workers(self._client, graph, self.resources)
             submitted = annotated(graph, self.resources)
@@ -251,3 +252,12 @@ class Executor:
             for f in futures:
                 f.release()
         return out
+
+
+def annotated(graph: dict, resources):
+    """``graph`` as a one-layer Dask HighLevelGraph whose nodes carry their ``resources`` annotation
+    (:class:`~bopbench.pipelines.gpu_resources.GpuResources`)."""
+    from dask.highlevelgraph import HighLevelGraph, MaterializedLayer
+
+    layer = MaterializedLayer(dict(graph), annotations={"resources": resources})
+    return HighLevelGraph({"bopbench": layer}, {"bopbench": set()})

@@ -50,8 +50,8 @@ def pin_threads() -> None:
     point reductions happen in the same order everywhere, so the threaded scheduler, a
     LocalCluster and a remote cluster write bit-identical CSVs.
 
-    The first call of a process should come from its main thread, as the threaded scheduler
-    does before it starts its node threads: OpenBLAS (0.3.30 and 0.3.31 measured) ignores
+    The first call of a process should come from its main thread, as the executor does before any
+    node thread starts (the threaded scheduler's, an in-process Dask worker's): OpenBLAS (0.3.30 and 0.3.31 measured) ignores
     ``openblas_set_num_threads`` from another thread once the main thread has set the count, so a
     second run in one process would otherwise run BLAS on every core and move scores by 1e-10.
     The limits are checked once set; a library left on more threads raises :class:`RuntimeError`.
@@ -75,7 +75,8 @@ def pin_threads() -> None:
             torch.set_num_threads(int(_pinned.pop("torch")))
             raise RuntimeError(f"could not limit {', '.join(left)} to one thread from thread "
                                f"{threading.current_thread().name!r}: pin the threads first from the "
-                               "main thread (bopbench.pipelines.threads.pin_threads)")
+                               "main thread (bopbench.pipelines.threads.pin_threads), or run the Dask "
+                               "workers as processes")
         try:  # Open3D's TBB reductions (ICP) otherwise depend on how TBB splits the work
             import open3d as o3d
 

@@ -19,8 +19,8 @@ from dataclasses import dataclass, field
 
 from bopbench.core.errors import BopbenchError
 from bopbench.core.stage_names import per_image_stages, stage_name
-from bopbench.core.run_record import (EVAL_DIR, MATCHES_ARTIFACT, PARENT_TAG, RECALL_PREFIX, RESULTS_DIR,  # noqa: F401
-                                      ROLE_CHILD, ROLE_TAG)
+from bopbench.core.run_record import (EVAL_DIR, EVALUATION_ARTIFACT, MATCHES_ARTIFACT, PARENT_TAG,  # noqa: F401
+                                      RECALL_PREFIX, RESULTS_DIR, ROLE_CHILD, ROLE_TAG)
 from bopbench.core.store import sqlite_path, store_lock
 
 STAGES: tuple[str, ...] = tuple(s.name for s in per_image_stages())
@@ -344,4 +344,25 @@ def download_matches(tracking_uri: str, runs: list[RunRecord], dst_dir) -> dict:
             out[r.run_id] = load_matches(Path(client.download_artifacts(r.run_id, MATCHES_ARTIFACT, str(dst))))
         except (MlflowException, OSError, DataError):
             continue  # unreadable artifact: that run simply has no paired comparison
+    return out
+
+
+def download_losses(tracking_uri: str, runs: list[RunRecord], dst_dir) -> dict[str, dict]:
+    """``{run_id: "loss_classes" entry}`` of the runs whose ``eval/evaluation.json`` holds per-target classes."""
+    import json
+    from pathlib import Path
+
+    from mlflow.exceptions import MlflowException
+
+    client, out = reader_client(tracking_uri), {}
+    for r in runs:
+        try:
+            dst = Path(dst_dir) / r.run_id
+            dst.mkdir(parents=True, exist_ok=True)
+            ev = json.loads(Path(client.download_artifacts(r.run_id, EVALUATION_ARTIFACT, str(dst))).read_text())
+        except (MlflowException, OSError, ValueError):
+            continue  # no evaluation artifact: no per-target classes for that run
+        loss = ev.get("loss_classes") or {}
+        if "targets" in loss:
+            out[r.run_id] = loss
     return out

@@ -15,36 +15,12 @@ from __future__ import annotations
 
 import base64
 import html
-import json
 from pathlib import Path
 
 import numpy as np
 
-from bopbench.reports.runs import RunRecord
+from bopbench.reports.runs import RunRecord, download_losses
 from bopbench.reports.segmentation import LOSS_CLASSES, class_label
-
-EVAL_ARTIFACT = "eval/evaluation.json"
-
-
-def download_losses(tracking_uri: str, runs: list[RunRecord], dst_dir: Path) -> dict[str, dict]:
-    """``{run_id: "loss_classes" entry}`` of the runs whose ``eval/evaluation.json`` holds per-target classes."""
-    from mlflow.exceptions import MlflowException
-
-    from bopbench.reports.runs import reader_client
-
-    client, out = reader_client(tracking_uri), {}
-    for r in runs:
-        try:
-            dst = Path(dst_dir) / r.run_id
-            dst.mkdir(parents=True, exist_ok=True)
-            ev = json.loads(Path(client.download_artifacts(r.run_id, EVAL_ARTIFACT, str(dst))).read_text())
-        except (MlflowException, OSError, ValueError):
-            continue  # no evaluation artifact: no per-target classes for that run
-        loss = ev.get("loss_classes") or {}
-        if "targets" in loss:
-            out[r.run_id] = loss
-    return out
-
 
 def pose_sources_rows(runs: list[RunRecord]) -> list[tuple[str, str, float | None, float | None]]:
     """``(run label, segmenter, share of the final poses, share of the correct poses)`` of each union's segmenters."""

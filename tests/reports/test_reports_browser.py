@@ -78,7 +78,8 @@ def test_report_renders_in_chromium(chromium, logged, report_dir, tmp_path):
     assert result["errors"] == [], result["errors"]
     assert result["requests"] == [], result["requests"]  # self-contained: nothing fetched
     assert console_errors(proc.stderr) == []
-    assert result["figures"] == result["rendered"] == 4
+    # scatter, ensembles, stage times, recall per object, and the leaderboard's (the runs span two datasets)
+    assert result["figures"] == result["rendered"] == 5
     # one scatter mark per run that has AR and FPS (all but the run without AR)
     assert result["scatter_points"] == len(logged.metrics) - 1
     # error bars: every plotted run logged its AR interval, and so did every ensemble's bar

@@ -267,6 +267,15 @@ def _scores_of_weights(matches, W: np.ndarray) -> dict:
     return out
 
 
+def dataset_seed_offset(dataset: str) -> int:
+    """The seed offset of a dataset's resamples where several datasets are resampled together (each on its
+    own: they are independent); stable across runs, benches and reports, so two runs of one dataset
+    still share their resamples."""
+    import zlib
+
+    return zlib.crc32(dataset.encode()) % 100_003
+
+
 def percentile_interval(values: np.ndarray, level: float = DEFAULT_LEVEL) -> tuple[float, float]:
     """``(low, high)`` percentile interval of the finite ``values`` (NaN when none is finite)."""
     v = np.asarray(values, dtype=np.float64)

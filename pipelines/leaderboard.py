@@ -255,22 +255,22 @@ def leaderboard_cells(result: LeaderboardResult) -> list:
             cells.append(LeaderboardCell(dataset, config, r.label, score,
                                          (lo, hi) if lo is not None and hi is not None else None,
                                          t if t > 0 else None, name, r.run_id, run.eval_skipped is None,
-                                         _draws(r, name, result.datasets.index(dataset), result.bootstrap)
+                                         _draws(r, name, dataset, result.bootstrap)
                                          if score is not None else None))
     return cells
 
 
-def _draws(res, score_name: str, dataset_index: int, settings):
+def _draws(res, score_name: str, dataset: str, settings):
     """The score on each bootstrap resample of one ensemble's images, from its matches file (None without
-    one, or without a bootstrap); dataset ``i`` draws from seed + i, so the datasets resample independently."""
+    one, or without a bootstrap), with the dataset's own seed offset (the datasets resample independently)."""
     from bopbench.core.run_record import MATCHES_FILE
-    from bopbench.evaluation.bootstrap import score_draws
+    from bopbench.evaluation.bootstrap import dataset_seed_offset, score_draws
     from bopbench.evaluation.image_matches import load_matches
 
     path = Path(res.out_dir) / MATCHES_FILE
     if settings is None or not path.exists():
         return None
-    return score_draws(load_matches(path), score_name, settings, seed_offset=dataset_index)[1]
+    return score_draws(load_matches(path), score_name, settings, seed_offset=dataset_seed_offset(dataset))[1]
 
 
 def leaderboard_table(result: LeaderboardResult):

@@ -251,7 +251,11 @@ def _runs_section(x: _ReportInputs) -> Section:
 def _leaderboard_section(x: _ReportInputs) -> Section | None:
     from bopbench.reports.leaderboard import leaderboard_section
 
-    return leaderboard_section(x.runs, x.fig_dir, x.data)
+    if len({r.dataset for r in x.runs}) < 2:
+        return None
+    with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:
+        matches = download_matches(x.tracking_uri, latest_per_key(x.runs), tmp)
+    return leaderboard_section(x.runs, x.fig_dir, x.data, matches)
 
 
 _SECTIONS = (_leaderboard_section, _scatter_section, _tables_section, _ensembles_section, _segmentation_section, _ablations_section,

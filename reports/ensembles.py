@@ -76,25 +76,18 @@ def _mean_draws(rs: list[RunRecord], matches: dict, settings) -> np.ndarray | No
     matching results. One dataset: the resamples of the run's own interval (seed offset 0: the
     logged interval, and the gain `bopbench compare` prints); several: each dataset resampled with
     its own seed offset (independent), so paired runs of one dataset still share resamples."""
-    from bopbench.evaluation.bootstrap import score_draws
+    from bopbench.evaluation.bootstrap import dataset_seed_offset, score_draws
 
     if not rs or any(r.run_id not in matches or r.score is None for r in rs):
         return None
     draws = []
     for r in sorted(rs, key=lambda r: r.dataset):
         try:
-            offset = _dataset_offset(r.dataset) if len(rs) > 1 else 0
+            offset = dataset_seed_offset(r.dataset) if len(rs) > 1 else 0
             draws.append(score_draws(matches[r.run_id], r.score_name, settings, offset)[1])
         except BopbenchError:
             return None
     return np.mean(np.stack(draws), axis=0)
-
-
-def _dataset_offset(dataset: str) -> int:
-    """A seed offset per dataset name (stable across runs and reports)."""
-    import zlib
-
-    return zlib.crc32(dataset.encode()) % 100_003
 
 
 def ensemble_stats(runs: list[RunRecord], matches: dict | None = None, settings=None) -> list[EnsembleStat]:

@@ -136,10 +136,25 @@ def leaderboard(cells: list[LeaderboardCell], datasets: list[str] | None = None)
     return Leaderboard(names.pop() if len(names) == 1 else "AR/AP", order, with_gt, tuple(rows))
 
 
-def cells_from_runs(runs: list[RunRecord]) -> list[LeaderboardCell]:
-    """The cells of tracked child runs (the latest of each dataset × ensemble × config)."""
+def cells_from_runs(runs: list[RunRecord], matches: dict | None = None, settings=None) -> list[LeaderboardCell]:
+    """The cells of tracked child runs (the latest of each dataset × ensemble × config); ``matches``
+    (``{run_id: matching results}``) gives each cell its bootstrap draws, for the mean's interval."""
     return [LeaderboardCell(r.dataset, r.config, r.ensemble, r.score, r.interval(), r.sec_per_image,
-                            r.score_name, r.run_id) for r in latest_per_key(runs)]
+                            r.score_name, r.run_id, draws=_run_draws(r, matches, settings))
+            for r in latest_per_key(runs)]
+
+
+def _run_draws(r: RunRecord, matches: dict | None, settings) -> np.ndarray | None:
+    from bopbench.core.errors import BopbenchError
+    from bopbench.evaluation.bootstrap import BootstrapSettings, dataset_seed_offset, score_draws
+
+    if not matches or r.run_id not in matches or r.score is None:
+        return None
+    try:
+        return score_draws(matches[r.run_id], r.score_name, settings or BootstrapSettings(),
+                           dataset_seed_offset(r.dataset))[1]
+    except BopbenchError:
+        return None
 
 
 def _score_text(v: float | None, ci: tuple[float, float] | None, has_gt: bool, cis: bool) -> str:
@@ -256,7 +271,7 @@ def leaderboard_png(table: Leaderboard, path: Path) -> Path:
     return path
 
 
-def leaderboard_section(runs: list[RunRecord], fig_dir: Path, data: dict):
+def leaderboard_section(runs: list[RunRecord], fig_dir: Path, data: dict, matches: dict | None = None):
     """The report's leaderboard section (a :class:`~bopbench.reports.page.Section`) for runs over two or more
     datasets, else None: one table per task and the scatter of its rows; ``data["leaderboard"]`` gets the tables."""
     from bopbench.reports.page import Section, figure_html
@@ -266,7 +281,7 @@ def leaderboard_section(runs: list[RunRecord], fig_dir: Path, data: dict):
         return None
     body, tables = "", []
     for task in tasks:
-        table = leaderboard(cells_from_runs([r for r in runs if r.task == task]))
+        table = leaderboard(cells_from_runs([r for r in runs if r.task == task], matches))
         tables.append({"task": task, **leaderboard_json(table)})
         leaderboard_png(table, fig_dir / f"leaderboard_{task}.png")
         body += (f"<h3>{html.escape(task)} — {html.escape(table.score_name)}</h3>" + leaderboard_html(table)

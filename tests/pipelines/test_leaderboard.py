@@ -137,16 +137,17 @@ def test_bench_datasets_refuses_before_anything_runs(three_root, tmp_path, capsy
 
 def test_mean_interval_resamples_each_dataset_on_its_own(board):
     from bopbench.core.run_record import MATCHES_FILE
-    from bopbench.evaluation.bootstrap import BootstrapSettings, percentile_interval, score_draws
+    from bopbench.evaluation.bootstrap import BootstrapSettings, dataset_seed_offset, percentile_interval, score_draws
     from bopbench.evaluation.image_matches import load_matches
 
     table = leaderboard_table(board)
     settings = BootstrapSettings(40, 0)
     for row in table.rows:
         draws = []
-        for i, ds in enumerate(table.with_gt):  # dataset i of the table draws from seed + i
+        for ds in table.with_gt:  # each dataset on its own seed offset
             res = next(r for r in board.runs[(ds, row.config)].results if r.label == row.ensemble)
-            draws.append(score_draws(load_matches(res.out_dir / MATCHES_FILE), "AR", settings, seed_offset=i)[1])
+            draws.append(score_draws(load_matches(res.out_dir / MATCHES_FILE), "AR", settings,
+                                     seed_offset=dataset_seed_offset(ds))[1])
         want = percentile_interval((draws[0] + draws[1]) / 2)
         assert row.mean_interval == pytest.approx(want, abs=1e-15)
         assert row.mean_interval[0] <= row.mean <= row.mean_interval[1]

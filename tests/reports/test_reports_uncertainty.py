@@ -8,8 +8,9 @@ import pytest
 
 from reports_fixtures import CONFIGS, DATASETS, synthetic_matches
 
-from bopbench.evaluation.bootstrap import BootstrapSettings, paired_difference, percentile_interval, score_draws
-from bopbench.reports.ensembles import _dataset_offset, ensemble_stats, gains_html, stats_html, union_gains
+from bopbench.evaluation.bootstrap import (BootstrapSettings, dataset_seed_offset, paired_difference,
+                                           percentile_interval, score_draws)
+from bopbench.reports.ensembles import ensemble_stats, gains_html, stats_html, union_gains
 from bopbench.reports.runs import RunRecord, download_matches, load_runs
 from bopbench.reports.scatter import scatter_data, scatter_figure
 
@@ -51,7 +52,7 @@ class TestEnsembleIntervals:
         assert s.datasets == tuple(sorted(DATASETS)) and s.ci_low < s.mean_score < s.ci_high
         # the mean of the datasets' independent draws (distinct seed offsets)
         by_ds = {r.dataset: r for r in runs}
-        draws = np.mean([score_draws(matches[by_ds[d].run_id], "AR", SET, _dataset_offset(d))[1]
+        draws = np.mean([score_draws(matches[by_ds[d].run_id], "AR", SET, dataset_seed_offset(d))[1]
                          for d in sorted(DATASETS)], axis=0)
         assert (s.ci_low, s.ci_high) == percentile_interval(draws, SET.level)
         (none,) = ensemble_stats(runs, {}, SET)  # two datasets, no matching results: no interval
@@ -123,3 +124,26 @@ class TestFromTheStore:
             if "AR_ci_low" in m:
                 assert f"[{m['AR_ci_low']:.3f}, {m['AR_ci_high']:.3f}]" in runs_table
                 assert f"{m['time_p90']:.3f}" in runs_table
+
+    def test_leaderboard_mean_interval_is_the_ensembles_mean_over_datasets(self, logged, report_dir):
+        """The report's leaderboard row and its ensembles section resample a mean over datasets alike."""
+        from bopbench.reports.leaderboard import cells_from_runs, leaderboard
+
+        runs = load_runs(logged.uri, logged.experiment)
+        matches = download_matches(logged.uri, runs, report_dir / "tmp-matches-lb")
+        loc = [r for r in runs if r.task == "localization"]
+        table = leaderboard(cells_from_runs(loc, matches))
+        stats = {(s.config, s.ensemble): s for s in ensemble_stats(loc, matches) if set(s.datasets) == set(table.with_gt)}
+        checked = 0
+        for row in table.rows:
+            if row.mean is None or (row.config, row.ensemble) not in stats:
+                continue
+            st = stats[(row.config, row.ensemble)]
+            assert row.mean == pytest.approx(st.mean_score, abs=1e-12)
+            assert row.mean_interval == pytest.approx((st.ci_low, st.ci_high), abs=1e-12)
+            checked += 1
+        assert checked >= 2
+        page = (report_dir / "index.html").read_text()
+        lb = page[page.index('id="leaderboard"'):]
+        lo, hi = table.rows[0].mean_interval
+        assert f"[{lo:.3f}, {hi:.3f}]" in lb[:lb.index("</table>")]

@@ -72,6 +72,16 @@ class _ReportInputs:
     overlay_target: object
     n_overlays: int
     stages: tuple
+    downloaded: dict = dataclasses.field(default_factory=dict)  # the runs' matching results, read once
+
+
+def _matches(x: _ReportInputs) -> dict:
+    """``{run_id: matching results}`` of the latest runs (the paired and pooled intervals), downloaded once
+    for every section that needs them."""
+    if "matches" not in x.downloaded:
+        with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:
+            x.downloaded["matches"] = download_matches(x.tracking_uri, latest_per_key(x.runs), tmp)
+    return x.downloaded["matches"]
 
 
 def _scatter_section(x: _ReportInputs) -> Section:
@@ -121,8 +131,7 @@ def _tables_section(x: _ReportInputs) -> Section:
 def _ensembles_section(x: _ReportInputs) -> Section:
     """Segmentation ensembles: every subset with its interval, each union's gain."""
     runs, fig_dir, data = x.runs, x.fig_dir, x.data
-    with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:
-        matches = download_matches(x.tracking_uri, latest_per_key(runs), tmp)
+    matches = _matches(x)
     stats = ens_mod.ensemble_stats(runs, matches)
     gains = ens_mod.union_gains(runs, matches)
     ens_mod.ensemble_png(stats, gains, fig_dir / "ensembles.png")
@@ -149,8 +158,7 @@ def _ablations_section(x: _ReportInputs) -> Section | None:
     ran them: ``bopbench bench --suite ablations`` / ``--suite deviations``)."""
     if not (abl_mod.ablation_tables(x.runs) or abl_mod.deviation_tables(x.runs)):
         return None
-    with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:  # for the paired intervals
-        matches = download_matches(x.tracking_uri, latest_per_key(x.runs), tmp)
+    matches = _matches(x)  # for the paired intervals
     abl = abl_mod.ablation_tables(x.runs, matches) + abl_mod.deviation_tables(x.runs, matches)
     section = Section(
         "ablations", "The paper's ablations",
@@ -253,9 +261,7 @@ def _leaderboard_section(x: _ReportInputs) -> Section | None:
 
     if len({r.dataset for r in x.runs}) < 2:
         return None
-    with tempfile.TemporaryDirectory(prefix="bopbench-report-") as tmp:
-        matches = download_matches(x.tracking_uri, latest_per_key(x.runs), tmp)
-    return leaderboard_section(x.runs, x.fig_dir, x.data, matches)
+    return leaderboard_section(x.runs, x.fig_dir, x.data, _matches(x))
 
 
 _SECTIONS = (_leaderboard_section, _scatter_section, _tables_section, _ensembles_section, _segmentation_section, _ablations_section,
